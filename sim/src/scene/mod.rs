@@ -1,0 +1,273 @@
+//! Scenes: the raw GPUDrive JSON model ([`file`]), its validating loader ([`json`]), and the
+//! compiled, centred structure-of-arrays [`Scene`] that the simulator reads.
+
+pub mod file;
+pub mod json;
+
+pub use file::{LOG_STEPS, ObjectRecord, Point, RoadRecord, SceneFile};
+pub use json::{LoadOptions, SceneError, load_scene_file, parse_scene};
+
+use crate::map::{Polyline, RoadMap};
+use std::sync::Arc;
+
+/// Log step at which an episode starts (ARCHITECTURE §4): t₀ = 1.0 s.
+pub const EPISODE_START_STEP: usize = 10;
+/// Log step at which an episode ends.
+pub const EPISODE_END_STEP: usize = 90;
+/// Simulation step length.
+pub const DT_S: f32 = 0.1;
+
+/// Object types the simulator keeps (`unset` and `other` are skipped).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ObjectType {
+    Vehicle,
+    Pedestrian,
+    Cyclist,
+}
+
+impl ObjectType {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ObjectType::Vehicle => "vehicle",
+            ObjectType::Pedestrian => "pedestrian",
+            ObjectType::Cyclist => "cyclist",
+        }
+    }
+    /// Vulnerable road user (pedestrian or cyclist).
+    pub fn is_vru(self) -> bool {
+        !matches!(self, ObjectType::Vehicle)
+    }
+}
+
+/// The seven road types of the format (`driveway` is skipped at compile time).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum RoadType {
+    RoadEdge = 0,
+    RoadLine = 1,
+    Lane = 2,
+    Crosswalk = 3,
+    SpeedBump = 4,
+    StopSign = 5,
+    Driveway = 6,
+}
+
+impl RoadType {
+    pub const COUNT: usize = 7;
+    pub fn parse(s: &str) -> Option<RoadType> {
+        Some(match s {
+            "road_edge" => RoadType::RoadEdge,
+            "road_line" => RoadType::RoadLine,
+            "lane" => RoadType::Lane,
+            "crosswalk" => RoadType::Crosswalk,
+            "speed_bump" => RoadType::SpeedBump,
+            "stop_sign" => RoadType::StopSign,
+            "driveway" => RoadType::Driveway,
+            _ => return None,
+        })
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RoadType::RoadEdge => "road_edge",
+            RoadType::RoadLine => "road_line",
+            RoadType::Lane => "lane",
+            RoadType::Crosswalk => "crosswalk",
+            RoadType::SpeedBump => "speed_bump",
+            RoadType::StopSign => "stop_sign",
+            RoadType::Driveway => "driveway",
+        }
+    }
+}
+
+/// What compilation left out, for `sim check`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SkipCounts {
+    pub unset_objects: usize,
+    pub other_objects: usize,
+    pub driveways: usize,
+}
+
+/// Object logs, structure-of-arrays. Per-step arrays are indexed `[obj * LOG_STEPS + step]`.
+#[derive(Clone, Debug, Default)]
+pub struct ObjectLogs {
+    pub num_objects: usize,
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub heading: Vec<f32>,
+    pub vx: Vec<f32>,
+    pub vy: Vec<f32>,
+    pub valid: Vec<bool>,
+    pub length: Vec<f32>,
+    pub width: Vec<f32>,
+    pub height: Vec<f32>,
+    pub goal_x: Vec<f32>,
+    pub goal_y: Vec<f32>,
+    pub kind: Vec<ObjectType>,
+    pub id: Vec<i64>,
+    pub is_expert: Vec<bool>,
+    /// Index of the object in the file's `objects` array.
+    pub raw_idx: Vec<u32>,
+}
+
+impl ObjectLogs {
+    #[inline]
+    pub fn at(obj: usize, step: usize) -> usize {
+        obj * LOG_STEPS + step
+    }
+    /// First and last valid log step of an object, if any.
+    pub fn valid_span(&self, obj: usize) -> Option<(usize, usize)> {
+        let v = &self.valid[obj * LOG_STEPS..(obj + 1) * LOG_STEPS];
+        let first = v.iter().position(|&b| b)?;
+        let last = v.iter().rposition(|&b| b)?;
+        Some((first, last))
+    }
+}
+
+/// A compiled scene: centred f32 state, ready to simulate. Shared through `Arc`.
+#[derive(Debug)]
+pub struct Scene {
+    /// `file:<stem>` or `gen/<family>/<seed>`.
+    pub id: String,
+    pub name: String,
+    /// The raw coordinates of the centred origin (the scene mean).
+    pub origin: [f64; 2],
+    pub objects: ObjectLogs,
+    /// Index of the ego (sdc) among the kept objects.
+    pub sdc_idx: usize,
+    pub map: Arc<RoadMap>,
+    pub skipped: SkipCounts,
+}
+
+impl Scene {
+    /// Compile a validated scene file. `file` names the source in errors.
+    pub fn compile(src: &SceneFile, id: impl Into<String>, file: &str) -> Result<Scene, SceneError> {
+        // Centre on the mean of valid object positions and road points.
+        let (mut sx, mut sy, mut n) = (0.0f64, 0.0f64, 0usize);
+        for o in &src.objects {
+            for (p, &v) in o.position.iter().zip(&o.valid) {
+                if v {
+                    sx += p.x;
+                    sy += p.y;
+                    n += 1;
+                }
+            }
+        }
+        for r in &src.roads {
+            for p in &r.geometry {
+                sx += p.x;
+                sy += p.y;
+                n += 1;
+            }
+        }
+        let origin = if n > 0 { [sx / n as f64, sy / n as f64] } else { [0.0, 0.0] };
+        let cx = |x: f64| (x - origin[0]) as f32;
+        let cy = |y: f64| (y - origin[1]) as f32;
+
+        let mut skipped = SkipCounts::default();
+        let mut logs = ObjectLogs::default();
+        let mut sdc_idx = None;
+        for (raw_idx, o) in src.objects.iter().enumerate() {
+            let kind = match o.kind.as_str() {
+                "vehicle" => ObjectType::Vehicle,
+                "pedestrian" => ObjectType::Pedestrian,
+                "cyclist" => ObjectType::Cyclist,
+                "unset" => {
+                    skipped.unset_objects += 1;
+                    continue;
+                }
+                _ => {
+                    skipped.other_objects += 1;
+                    continue;
+                }
+            };
+            if src.sdc_track_index == Some(raw_idx as i64) {
+                sdc_idx = Some(logs.num_objects);
+            }
+            let n = o.position.len();
+            for t in 0..LOG_STEPS {
+                // Lenient legacy logs shorter than 91 steps hold their last sample.
+                let s = t.min(n - 1);
+                logs.x.push(cx(o.position[s].x));
+                logs.y.push(cy(o.position[s].y));
+                logs.heading.push(crate::math::wrap_angle(o.heading[s] as f32));
+                logs.vx.push(o.velocity[s][0] as f32);
+                logs.vy.push(o.velocity[s][1] as f32);
+                logs.valid.push(o.valid[s]);
+            }
+            logs.length.push(o.length as f32);
+            logs.width.push(o.width as f32);
+            logs.height.push(o.height.unwrap_or(1.5) as f32);
+            logs.goal_x.push(cx(o.goal.x));
+            logs.goal_y.push(cy(o.goal.y));
+            logs.kind.push(kind);
+            logs.id.push(o.id.unwrap_or(raw_idx as i64));
+            logs.is_expert.push(o.mark_as_expert.unwrap_or(false));
+            logs.raw_idx.push(raw_idx as u32);
+            logs.num_objects += 1;
+        }
+        let sdc_idx = match (src.sdc_track_index, sdc_idx) {
+            (Some(_), Some(i)) => i,
+            (Some(i), None) => {
+                return Err(SceneError::field(file, "metadata.sdc_track_index", format!("object {i} is of type {:?}, which the simulator skips", src.objects[i as usize].kind)));
+            }
+            // Lenient files without metadata: the first vehicle is the ego.
+            (None, _) => logs.kind.iter().position(|&k| k == ObjectType::Vehicle).ok_or_else(|| SceneError::field(file, "objects", "no vehicle to serve as the ego"))?,
+        };
+        if logs.kind[sdc_idx] != ObjectType::Vehicle {
+            return Err(SceneError::field(file, "metadata.sdc_track_index", "the ego must be a vehicle"));
+        }
+        if !logs.valid[ObjectLogs::at(sdc_idx, EPISODE_START_STEP)] {
+            return Err(SceneError::field(
+                file,
+                format!("objects[{}].valid[{EPISODE_START_STEP}]", logs.raw_idx[sdc_idx]),
+                "the ego is not valid at the episode start step",
+            ));
+        }
+
+        let mut polylines = Vec::new();
+        for (i, r) in src.roads.iter().enumerate() {
+            let Some(kind) = RoadType::parse(&r.kind) else { continue };
+            if kind == RoadType::Driveway {
+                skipped.driveways += 1;
+                continue;
+            }
+            polylines.push(Polyline { kind, id: r.id.unwrap_or(i as i64), points: r.geometry.iter().map(|p| [cx(p.x), cy(p.y)]).collect() });
+        }
+        if polylines.is_empty() {
+            return Err(SceneError::field(file, "roads", "no usable roads (all are driveways)"));
+        }
+        let mut b = [f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY];
+        for i in 0..logs.x.len() {
+            if logs.valid[i] {
+                b = [b[0].min(logs.x[i]), b[1].min(logs.y[i]), b[2].max(logs.x[i]), b[3].max(logs.y[i])];
+            }
+        }
+        let map = RoadMap::build(polylines, b);
+        Ok(Scene { id: id.into(), name: src.name.clone(), origin, objects: logs, sdc_idx, map: Arc::new(map), skipped })
+    }
+
+    /// Load, validate and compile a scene file; its id is `file:<stem>`.
+    pub fn load(path: &std::path::Path, opts: LoadOptions) -> Result<Scene, SceneError> {
+        let file = path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+        let raw = load_scene_file(path, opts)?;
+        let stem = path.file_stem().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+        Scene::compile(&raw, format!("file:{stem}"), &file)
+    }
+
+    /// Vehicles controlled under `control = "all_vehicles"`: valid at t₀, not expert, and not
+    /// static (goal farther than the goal radius from the start, or moving in the log).
+    pub fn controllable(&self, obj: usize) -> bool {
+        let o = &self.objects;
+        if obj == self.sdc_idx {
+            return true;
+        }
+        if o.kind[obj] != ObjectType::Vehicle || o.is_expert[obj] {
+            return false;
+        }
+        let i0 = ObjectLogs::at(obj, EPISODE_START_STEP);
+        if !o.valid[i0] {
+            return false;
+        }
+        let (gx, gy) = (o.goal_x[obj] - o.x[i0], o.goal_y[obj] - o.y[i0]);
+        (gx * gx + gy * gy).sqrt() > crate::world::GOAL_RADIUS_M
+    }
+}
