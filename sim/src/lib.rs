@@ -6,7 +6,16 @@
 //! step threat c_t and rollout threat ξ ([`threat`]), per-episode safety metrics ([`metrics`])
 //! and rendering ([`render`]). See ARCHITECTURE §3–§6.
 
+pub mod config;
 pub mod map;
 pub mod math;
+pub mod perturb;
+pub mod rng;
 pub mod scene;
+pub mod testkit;
+pub mod vec_env;
 pub mod world;
+
+pub use config::{Control, ObsLayout, SimConfig};
+pub use perturb::{EpisodeInit, Perturbation};
+pub use scene::Scene;

@@ -1,0 +1,165 @@
+//! Simulator configuration: control mode, observation layout, collision and reward settings.
+//!
+//! [`SimConfig`] is validated once ([`SimConfig::validate`]); the observation layout
+//! [`ObsLayout`] is the one description of the observation vector shared by sim, policy and
+//! perturber.
+
+use serde::{Deserialize, Serialize};
+
+/// Which agents the policy drives.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Control {
+    /// Only the ego (sdc); every other object replays its (perturbed) log. Default.
+    #[default]
+    Sdc,
+    /// Every valid, non-static, non-expert vehicle, GPUDrive-style.
+    AllVehicles,
+}
+
+/// Layout of one agent's observation: ego (6), P partner slots × 10, R road slots × 13.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct ObsLayout {
+    /// Partner slots P (default 16; `gpudrive` preset 63).
+    pub num_partners: usize,
+    /// Road-segment slots R (default 64; `gpudrive` preset 200).
+    pub num_roads: usize,
+}
+
+impl ObsLayout {
+    pub const EGO_DIM: usize = 6;
+    pub const PARTNER_DIM: usize = 10;
+    pub const ROAD_DIM: usize = 13;
+    /// Observation radius; positions are divided by it.
+    pub const RADIUS_M: f32 = 50.0;
+
+    pub const DEFAULT: ObsLayout = ObsLayout { num_partners: 16, num_roads: 64 };
+    pub const GPUDRIVE: ObsLayout = ObsLayout { num_partners: 63, num_roads: 200 };
+
+    pub fn preset(name: &str) -> Option<ObsLayout> {
+        match name {
+            "default" => Some(Self::DEFAULT),
+            "gpudrive" => Some(Self::GPUDRIVE),
+            _ => None,
+        }
+    }
+
+    /// Total floats per agent.
+    pub const fn dim(&self) -> usize {
+        Self::EGO_DIM + self.num_partners * Self::PARTNER_DIM + self.num_roads * Self::ROAD_DIM
+    }
+    pub const fn partner_offset(&self) -> usize {
+        Self::EGO_DIM
+    }
+    pub const fn road_offset(&self) -> usize {
+        Self::EGO_DIM + self.num_partners * Self::PARTNER_DIM
+    }
+
+    /// A stable hash of the layout (FNV-1a over its defining numbers), carried in policy
+    /// snapshots so a snapshot for another layout is refused.
+    pub fn hash(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for v in [1u64, Self::EGO_DIM as u64, Self::PARTNER_DIM as u64, Self::ROAD_DIM as u64, self.num_partners as u64, self.num_roads as u64] {
+            for b in v.to_le_bytes() {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x100_0000_01b3);
+            }
+        }
+        h
+    }
+}
+
+impl Default for ObsLayout {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
+/// Reward weights (paper Appendix A): r = −3.5·d_col − 0.75·d_off + 0.5·d_goal.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardConfig {
+    /// Paid once, at the collision step (default −3.5).
+    pub collision: f32,
+    /// Paid every step the agent is off-road (default −0.75).
+    pub off_road: f32,
+    /// Paid once, when the goal is reached (default 0.5).
+    pub goal: f32,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig { collision: -3.5, off_road: -0.75, goal: 0.5 }
+    }
+}
+
+/// Simulator configuration.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// Which agents are controlled (default `sdc`).
+    pub control: Control,
+    /// Observation layout (default P = 16, R = 64).
+    pub obs: ObsLayout,
+    /// Scale of object boxes in collision tests (default 1.0; GPUDrive uses 0.7).
+    pub collision_box_scale: f32,
+    /// Goal radius in metres (default 2.0).
+    pub goal_radius_m: f32,
+    /// Reward weights.
+    pub reward: RewardConfig,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig { control: Control::Sdc, obs: ObsLayout::DEFAULT, collision_box_scale: 1.0, goal_radius_m: crate::world::GOAL_RADIUS_M, reward: RewardConfig::default() }
+    }
+}
+
+/// An invalid configuration; lists every problem found.
+#[derive(Debug, thiserror::Error)]
+#[error("invalid sim config: {}", .0.join("; "))]
+pub struct ConfigError(pub Vec<String>);
+
+impl SimConfig {
+    /// Check every field; all problems are reported together.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let mut errs = Vec::new();
+        if self.obs.num_partners == 0 || self.obs.num_partners > 256 {
+            errs.push(format!("obs.num_partners must be in 1..=256, got {}", self.obs.num_partners));
+        }
+        if self.obs.num_roads == 0 || self.obs.num_roads > 1024 {
+            errs.push(format!("obs.num_roads must be in 1..=1024, got {}", self.obs.num_roads));
+        }
+        if !(self.collision_box_scale > 0.0 && self.collision_box_scale <= 2.0) {
+            errs.push(format!("collision_box_scale must be in (0, 2], got {}", self.collision_box_scale));
+        }
+        if !(self.goal_radius_m > 0.0 && self.goal_radius_m.is_finite()) {
+            errs.push(format!("goal_radius_m must be positive, got {}", self.goal_radius_m));
+        }
+        for (k, v) in [("reward.collision", self.reward.collision), ("reward.off_road", self.reward.off_road), ("reward.goal", self.reward.goal)] {
+            if !v.is_finite() {
+                errs.push(format!("{k} must be finite, got {v}"));
+            }
+        }
+        if errs.is_empty() { Ok(()) } else { Err(ConfigError(errs)) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layout_dims() {
+        assert_eq!(ObsLayout::DEFAULT.dim(), 6 + 160 + 832);
+        assert_eq!(ObsLayout::GPUDRIVE.dim(), 6 + 630 + 2600);
+        assert_ne!(ObsLayout::DEFAULT.hash(), ObsLayout::GPUDRIVE.hash());
+    }
+
+    #[test]
+    fn validate_reports_all() {
+        let c = SimConfig { collision_box_scale: 0.0, goal_radius_m: -1.0, ..Default::default() };
+        let e = c.validate().unwrap_err();
+        assert_eq!(e.0.len(), 2, "{e}");
+    }
+}

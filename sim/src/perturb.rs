@@ -1,0 +1,346 @@
+//! Perturbations z and their application (ARCHITECTURE §3).
+//!
+//! A perturbation selects up to K = 8 objects, each with a speed scale δv_i and a spawn shift
+//! δt_i, and offsets the ego's initial state by (δs, δd, δψ, δv). Applying it is a pure
+//! function `(&Arc<Scene>, &Perturbation) -> EpisodeInit` that shares the scene and copies
+//! nothing large. [`Perturbation`] is fixed-size and `Copy`, so auto-resets allocate nothing.
+
+use crate::math::{Obb, wrap_angle};
+use crate::scene::{EPISODE_START_STEP, ObjectLogs, Scene};
+use crate::world::replay::replay;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// K: objects a perturbation may select.
+pub const MAX_SELECTED: usize = 8;
+/// How many times an infeasible ego offset is halved before it is dropped.
+pub const MAX_EGO_HALVINGS: u32 = 3;
+
+/// Per-object part of z.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectPerturbation {
+    /// Index of the object among the scene's kept objects.
+    pub obj: u32,
+    /// Relative speed scale δv_i: the object replays its log on a clock running at (1 + δv_i).
+    #[serde(default)]
+    pub dv: f32,
+    /// Spawn time shift δt_i in seconds; positive means it appears later.
+    #[serde(default)]
+    pub dt_s: f32,
+}
+
+/// Ego part of z.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EgoPerturbation {
+    /// Longitudinal offset δs along the initial heading, m.
+    pub ds_m: f32,
+    /// Lateral offset δd to the left of the initial heading, m.
+    pub dd_m: f32,
+    /// Heading offset δψ, rad.
+    pub dpsi_rad: f32,
+    /// Speed offset δv, m/s (the speed is clamped at 0).
+    pub dv_mps: f32,
+}
+
+impl EgoPerturbation {
+    fn scaled(self, f: f32) -> EgoPerturbation {
+        EgoPerturbation { ds_m: self.ds_m * f, dd_m: self.dd_m * f, dpsi_rad: self.dpsi_rad * f, dv_mps: self.dv_mps * f }
+    }
+    pub fn is_zero(&self) -> bool {
+        *self == EgoPerturbation::default()
+    }
+}
+
+/// A perturbation z. Serialised as `{"objects": [...], "ego": {...}}`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "PerturbationRepr", into = "PerturbationRepr")]
+pub struct Perturbation {
+    selected: [ObjectPerturbation; MAX_SELECTED],
+    num_selected: u8,
+    pub ego: EgoPerturbation,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PerturbationRepr {
+    #[serde(default)]
+    objects: Vec<ObjectPerturbation>,
+    #[serde(default)]
+    ego: EgoPerturbation,
+}
+
+impl From<Perturbation> for PerturbationRepr {
+    fn from(p: Perturbation) -> Self {
+        PerturbationRepr { objects: p.objects().to_vec(), ego: p.ego }
+    }
+}
+
+impl TryFrom<PerturbationRepr> for Perturbation {
+    type Error = PerturbError;
+    fn try_from(r: PerturbationRepr) -> Result<Self, PerturbError> {
+        Perturbation::new(&r.objects, r.ego)
+    }
+}
+
+/// A perturbation that cannot be applied.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PerturbError {
+    #[error("a perturbation selects at most {MAX_SELECTED} objects, got {0}")]
+    TooMany(usize),
+    #[error("objects[{idx}].obj: object {obj} does not exist (the scene has {num_objects})")]
+    NoSuchObject { idx: usize, obj: u32, num_objects: usize },
+    #[error("objects[{idx}].obj: object {obj} is selected twice")]
+    Duplicate { idx: usize, obj: u32 },
+    #[error("{0}: must be finite")]
+    NonFinite(String),
+    #[error("objects[{0}].dv: the speed scale must be > −1")]
+    ReversedClock(usize),
+}
+
+impl Perturbation {
+    /// The zero perturbation: the original scene.
+    pub const ZERO: Perturbation = Perturbation { selected: [ObjectPerturbation { obj: 0, dv: 0.0, dt_s: 0.0 }; MAX_SELECTED], num_selected: 0, ego: EgoPerturbation { ds_m: 0.0, dd_m: 0.0, dpsi_rad: 0.0, dv_mps: 0.0 } };
+
+    pub fn new(objects: &[ObjectPerturbation], ego: EgoPerturbation) -> Result<Perturbation, PerturbError> {
+        if objects.len() > MAX_SELECTED {
+            return Err(PerturbError::TooMany(objects.len()));
+        }
+        let mut p = Perturbation { ego, ..Perturbation::ZERO };
+        for (i, o) in objects.iter().enumerate() {
+            if !o.dv.is_finite() {
+                return Err(PerturbError::NonFinite(format!("objects[{i}].dv")));
+            }
+            if !o.dt_s.is_finite() {
+                return Err(PerturbError::NonFinite(format!("objects[{i}].dt_s")));
+            }
+            if o.dv <= -1.0 {
+                return Err(PerturbError::ReversedClock(i));
+            }
+            if objects[..i].iter().any(|q| q.obj == o.obj) {
+                return Err(PerturbError::Duplicate { idx: i, obj: o.obj });
+            }
+            p.selected[i] = *o;
+        }
+        for (k, v) in [("ego.ds_m", ego.ds_m), ("ego.dd_m", ego.dd_m), ("ego.dpsi_rad", ego.dpsi_rad), ("ego.dv_mps", ego.dv_mps)] {
+            if !v.is_finite() {
+                return Err(PerturbError::NonFinite(k.into()));
+            }
+        }
+        p.num_selected = objects.len() as u8;
+        Ok(p)
+    }
+
+    /// The selected objects.
+    pub fn objects(&self) -> &[ObjectPerturbation] {
+        &self.selected[..self.num_selected as usize]
+    }
+
+    /// Speed scale and spawn shift of object `obj` (zeros when it is not selected).
+    #[inline]
+    pub fn clock_of(&self, obj: usize) -> (f32, f32) {
+        self.objects().iter().find(|o| o.obj as usize == obj).map(|o| (o.dv, o.dt_s)).unwrap_or((0.0, 0.0))
+    }
+
+    pub fn is_zero(&self) -> bool {
+        self.ego.is_zero() && self.objects().iter().all(|o| o.dv == 0.0 && o.dt_s == 0.0)
+    }
+}
+
+/// What happened to the ego part of z.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EgoAdjustment {
+    /// Times the ego offset was halved because the start overlapped an object or a road edge.
+    pub halvings: u32,
+    /// The ego offset was dropped after [`MAX_EGO_HALVINGS`] halvings.
+    pub dropped: bool,
+}
+
+/// Initial ego state.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EgoStart {
+    pub x: f32,
+    pub y: f32,
+    pub heading: f32,
+    pub speed: f32,
+}
+
+/// Everything an episode needs to start: the shared scene, the (possibly adjusted)
+/// perturbation and the ego start.
+#[derive(Clone, Debug)]
+pub struct EpisodeInit {
+    pub scene: Arc<Scene>,
+    /// The perturbation as applied (the ego part after any halving).
+    pub perturbation: Perturbation,
+    /// The perturbation as requested.
+    pub requested: Perturbation,
+    pub ego: EgoStart,
+    pub adjustment: EgoAdjustment,
+}
+
+fn ego_start(scene: &Scene, ego: &EgoPerturbation) -> EgoStart {
+    let o = &scene.objects;
+    let i = ObjectLogs::at(scene.sdc_idx, EPISODE_START_STEP);
+    let h = o.heading[i];
+    let (s, c) = h.sin_cos();
+    let speed = (o.vx[i] * o.vx[i] + o.vy[i] * o.vy[i]).sqrt();
+    EgoStart {
+        x: o.x[i] + c * ego.ds_m - s * ego.dd_m,
+        y: o.y[i] + s * ego.ds_m + c * ego.dd_m,
+        heading: wrap_angle(h + ego.dpsi_rad),
+        speed: (speed + ego.dv_mps).max(0.0),
+    }
+}
+
+/// Does an ego box at `start` overlap any object present at t₀ or any road edge?
+fn start_overlaps(scene: &Scene, p: &Perturbation, start: &EgoStart) -> bool {
+    let o = &scene.objects;
+    let ego = Obb::new(start.x, start.y, start.heading, o.length[scene.sdc_idx], o.width[scene.sdc_idx]);
+    for j in 0..o.num_objects {
+        if j == scene.sdc_idx {
+            continue;
+        }
+        let (dv, dt) = p.clock_of(j);
+        if let Some(s) = replay(o, j, 0, dv, dt / crate::scene::DT_S) {
+            if ego.intersects(&Obb::new(s.x, s.y, s.heading, o.length[j], o.width[j])) {
+                return true;
+            }
+        }
+    }
+    crate::world::collision::touches_edge(&scene.map, &ego)
+}
+
+/// Apply z to a scene. An ego start that overlaps an object or a road edge is halved up to
+/// [`MAX_EGO_HALVINGS`] times, then dropped; the result says so.
+pub fn apply(scene: &Arc<Scene>, z: &Perturbation) -> Result<EpisodeInit, PerturbError> {
+    let n = scene.objects.num_objects;
+    for (idx, o) in z.objects().iter().enumerate() {
+        if o.obj as usize >= n {
+            return Err(PerturbError::NoSuchObject { idx, obj: o.obj, num_objects: n });
+        }
+    }
+    let mut applied = *z;
+    let mut adjustment = EgoAdjustment::default();
+    let mut start = ego_start(scene, &applied.ego);
+    if !z.ego.is_zero() {
+        while start_overlaps(scene, &applied, &start) {
+            if adjustment.halvings == MAX_EGO_HALVINGS {
+                adjustment.dropped = true;
+                applied.ego = EgoPerturbation::default();
+                start = ego_start(scene, &applied.ego);
+                break;
+            }
+            adjustment.halvings += 1;
+            applied.ego = z.ego.scaled(0.5f32.powi(adjustment.halvings as i32));
+            start = ego_start(scene, &applied.ego);
+        }
+    }
+    Ok(EpisodeInit { scene: Arc::clone(scene), perturbation: applied, requested: *z, ego: start, adjustment })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::SimConfig;
+    use crate::testkit::{Car, compile, straight_road};
+    use crate::world::World;
+
+    fn lead_scene() -> Arc<Scene> {
+        // Ego at x=0 (log step 0) at 10 m/s; lead 30 m ahead at 10 m/s.
+        compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(30.0, 0.0, 10.0)], 5.5))
+    }
+
+    fn lead_x(w: &World) -> f32 {
+        w.x[1]
+    }
+
+    #[test]
+    fn speed_scale_moves_lead_15m_farther_after_3s() {
+        let scene = lead_scene();
+        let cfg = SimConfig::default();
+        let mut w0 = World::new(cfg, &apply(&scene, &Perturbation::ZERO).unwrap());
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.5, dt_s: 0.0 }], EgoPerturbation::default()).unwrap();
+        let mut w1 = World::new(cfg, &apply(&scene, &z).unwrap());
+        let keep = crate::world::dynamics::encode_action(0.0, 0.0);
+        for _ in 0..30 {
+            w0.step(&[keep]);
+            w1.step(&[keep]);
+        }
+        let gap = lead_x(&w1) - lead_x(&w0);
+        assert!((gap - 15.0).abs() <= 0.1, "gap {gap}");
+        assert!((w1.vx[1] - 15.0).abs() < 1e-4, "velocity is scaled: {}", w1.vx[1]);
+    }
+
+    #[test]
+    fn spawn_shift_keeps_object_absent_for_exactly_10_steps() {
+        let scene = lead_scene();
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.0, dt_s: 1.0 }], EgoPerturbation::default()).unwrap();
+        let mut w = World::new(SimConfig::default(), &apply(&scene, &z).unwrap());
+        let mut absent = 0;
+        let mut first_present = None;
+        let keep = crate::world::dynamics::encode_action(0.0, 0.0);
+        for k in 0..40 {
+            if !w.present[1] {
+                absent += 1;
+            } else if first_present.is_none() {
+                first_present = Some(k);
+            }
+            w.step(&[keep]);
+        }
+        assert_eq!(absent, 10);
+        assert_eq!(first_present, Some(10));
+        // It appears where its log was at the episode start.
+        let w0 = World::new(SimConfig::default(), &apply(&scene, &Perturbation::ZERO).unwrap());
+        let mut w = World::new(SimConfig::default(), &apply(&scene, &z).unwrap());
+        for _ in 0..10 {
+            w.step(&[keep]);
+        }
+        assert_eq!(w.x[1], w0.x[1]);
+    }
+
+    #[test]
+    fn ego_offsets_move_the_start_exactly() {
+        let scene = lead_scene();
+        let base = apply(&scene, &Perturbation::ZERO).unwrap().ego;
+        let ego = EgoPerturbation { ds_m: 2.0, dd_m: -0.5, dpsi_rad: 0.1, dv_mps: 1.5 };
+        let init = apply(&scene, &Perturbation::new(&[], ego).unwrap()).unwrap();
+        assert_eq!(init.adjustment, EgoAdjustment::default());
+        assert_eq!(init.ego.x, base.x + 2.0);
+        assert_eq!(init.ego.y, base.y - 0.5);
+        assert!((init.ego.heading - (base.heading + 0.1)).abs() < 1e-7);
+        assert_eq!(init.ego.speed, base.speed + 1.5);
+    }
+
+    #[test]
+    fn ego_offset_into_a_car_is_shrunk() {
+        // Lead 6 m ahead (centre to centre; boxes 4.5 m long leave a 1.5 m gap).
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(6.0, 0.0, 10.0)], 5.5));
+        let ego = EgoPerturbation { ds_m: 4.0, ..Default::default() };
+        let init = apply(&scene, &Perturbation::new(&[], ego).unwrap()).unwrap();
+        // 4 m overlaps; 2 m overlaps (gap 1.5 m); 1 m fits.
+        assert_eq!(init.adjustment, EgoAdjustment { halvings: 2, dropped: false });
+        assert_eq!(init.perturbation.ego.ds_m, 1.0);
+        // An offset that never fits is dropped.
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(4.6, 0.0, 10.0)], 5.5));
+        let init = apply(&scene, &Perturbation::new(&[], ego).unwrap()).unwrap();
+        assert_eq!(init.adjustment, EgoAdjustment { halvings: 3, dropped: true });
+        assert!(init.perturbation.ego.is_zero());
+    }
+
+    #[test]
+    fn bad_perturbations_are_refused() {
+        let scene = lead_scene();
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 9, dv: 0.0, dt_s: 0.0 }], EgoPerturbation::default()).unwrap();
+        assert!(matches!(apply(&scene, &z), Err(PerturbError::NoSuchObject { obj: 9, .. })));
+        assert!(Perturbation::new(&[ObjectPerturbation { obj: 1, dv: f32::NAN, dt_s: 0.0 }], EgoPerturbation::default()).is_err());
+        assert!(Perturbation::new(&[ObjectPerturbation { obj: 1, dv: -1.0, dt_s: 0.0 }], EgoPerturbation::default()).is_err());
+        let json = r#"{"objects":[{"obj":1,"dv":0.5},{"obj":1,"dv":0.1}]}"#;
+        assert!(serde_json::from_str::<Perturbation>(json).is_err());
+        let ok: Perturbation = serde_json::from_str(r#"{"objects":[{"obj":1,"dv":0.5,"dt_s":1.0}],"ego":{"ds_m":1.0}}"#).unwrap();
+        assert_eq!(ok.objects().len(), 1);
+        assert_eq!(ok.ego.ds_m, 1.0);
+        let back: Perturbation = serde_json::from_str(&serde_json::to_string(&ok).unwrap()).unwrap();
+        assert_eq!(back, ok);
+    }
+}

@@ -1,0 +1,76 @@
+//! Hand-made scenes for tests (this crate's and downstream crates'): a straight two-lane road
+//! along +x with road edges at y = ±`half_road_m`, and vehicles on constant-speed logs.
+
+use crate::scene::{LOG_STEPS, ObjectRecord, Point, RoadRecord, SceneFile};
+
+/// A vehicle on a constant-velocity log along +x.
+#[derive(Clone, Copy, Debug)]
+pub struct Car {
+    /// Position at log step 0.
+    pub x0: f64,
+    pub y: f64,
+    pub speed_mps: f64,
+    pub length: f64,
+    pub width: f64,
+    pub kind: &'static str,
+}
+
+impl Car {
+    pub fn at(x0: f64, y: f64, speed_mps: f64) -> Car {
+        Car { x0, y, speed_mps, length: 4.5, width: 2.0, kind: "vehicle" }
+    }
+}
+
+/// Build a scene file: car 0 is the ego (sdc).
+pub fn straight_road(cars: &[Car], half_road_m: f64) -> SceneFile {
+    let objects = cars
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let pos: Vec<Point> = (0..LOG_STEPS).map(|t| Point { x: c.x0 + c.speed_mps * t as f64 * 0.1, y: c.y, z: Some(0.0) }).collect();
+            let goal = pos[LOG_STEPS - 1];
+            ObjectRecord {
+                position: pos,
+                width: c.width,
+                length: c.length,
+                height: Some(1.5),
+                heading: vec![0.0; LOG_STEPS],
+                velocity: vec![[c.speed_mps, 0.0]; LOG_STEPS],
+                valid: vec![true; LOG_STEPS],
+                goal,
+                kind: c.kind.to_string(),
+                id: Some(i as i64),
+                mark_as_expert: Some(false),
+            }
+        })
+        .collect();
+    let edge = |y: f64, id: i64| RoadRecord {
+        geometry: (0..=50).map(|i| Point { x: -100.0 + 10.0 * i as f64, y, z: Some(0.0) }).collect(),
+        kind: "road_edge".into(),
+        map_element_id: Some(id),
+        id: Some(id),
+    };
+    let lane = RoadRecord {
+        geometry: (0..=50).map(|i| Point { x: -100.0 + 10.0 * i as f64, y: 0.0, z: Some(0.0) }).collect(),
+        kind: "lane".into(),
+        map_element_id: Some(2),
+        id: Some(2),
+    };
+    SceneFile {
+        name: "testkit".into(),
+        scenario_id: Some("testkit".into()),
+        objects,
+        roads: vec![edge(-half_road_m, 0), edge(half_road_m, 1), lane],
+        tl_states: serde_json::Value::Object(Default::default()),
+        sdc_track_index: Some(0),
+        metadata_extra: Default::default(),
+    }
+}
+
+/// Compile a test scene into an `Arc<Scene>`.
+pub fn compile(file: &SceneFile) -> std::sync::Arc<crate::Scene> {
+    match crate::Scene::compile(file, "test", "test.json") {
+        Ok(s) => std::sync::Arc::new(s),
+        Err(e) => panic!("test scene does not compile: {e}"),
+    }
+}

@@ -1,0 +1,259 @@
+//! `VecEnv`: E worlds stepped together on an owned rayon pool (ARCHITECTURE §4).
+//!
+//! Observations go into a caller-visible buffer `[E][A][D]` (A agent slots per env, 1 under
+//! `control = "sdc"`), actions come from a caller buffer `[E][A]`. When an episode ends the
+//! env auto-resets through the caller's hook, which supplies the next (scene, perturbation,
+//! seed); the finished episode's summary is kept in [`VecEnv::finished`]. Stepping allocates
+//! nothing after warm-up and gives bit-identical results on any number of threads.
+
+use crate::config::SimConfig;
+use crate::perturb::EpisodeInit;
+use crate::world::{ObsScratch, World, write_obs};
+use rayon::prelude::*;
+
+/// What the hook returns for an env that needs a new episode.
+#[derive(Clone, Debug)]
+pub struct EpisodeStart {
+    pub init: EpisodeInit,
+    /// Seed of the episode's random streams (action sampling in the actor).
+    pub seed: u64,
+}
+
+/// Summary of an episode that ended at the last step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FinishedEpisode {
+    pub env_idx: usize,
+    pub seed: u64,
+    /// Return of the ego (agent 0).
+    pub ego_return: f32,
+    pub length: u32,
+    pub collided: bool,
+    pub off_road: bool,
+    pub goal: bool,
+    pub truncated: bool,
+}
+
+/// One env slot: the world, scratch and per-episode bookkeeping.
+#[derive(Debug)]
+struct Slot {
+    world: World,
+    scratch: ObsScratch,
+    seed: u64,
+    collided: bool,
+    off_road: bool,
+    goal: bool,
+    ended: bool,
+}
+
+impl Slot {
+    fn start(&mut self, s: &EpisodeStart) {
+        self.world.reset(&s.init);
+        self.seed = s.seed;
+        self.collided = false;
+        self.off_road = false;
+        self.goal = false;
+        self.ended = false;
+    }
+
+    fn step_and_observe(&mut self, actions: &[u16], obs: &mut [f32], rewards: &mut [f32], dones: &mut [u8], cfg: &SimConfig) {
+        let w = &mut self.world;
+        w.step(actions);
+        let e = w.events[0];
+        self.collided |= e.collided_with.is_some();
+        self.off_road |= e.off_road;
+        self.goal |= e.goal;
+        self.ended = w.is_over();
+        let d = cfg.obs.dim();
+        let na = w.num_agents().min(rewards.len());
+        for a in 0..rewards.len() {
+            if a < na {
+                rewards[a] = w.reward[a];
+                dones[a] = w.done[a] as u8;
+                write_obs(w, a, &cfg.obs, &mut obs[a * d..(a + 1) * d], &mut self.scratch);
+            } else {
+                rewards[a] = 0.0;
+                dones[a] = 1;
+                obs[a * d..(a + 1) * d].fill(0.0);
+            }
+        }
+    }
+
+    fn observe(&mut self, obs: &mut [f32], cfg: &SimConfig) {
+        let d = cfg.obs.dim();
+        let na = self.world.num_agents();
+        for a in 0..obs.len() / d {
+            if a < na {
+                write_obs(&self.world, a, &cfg.obs, &mut obs[a * d..(a + 1) * d], &mut self.scratch);
+            } else {
+                obs[a * d..(a + 1) * d].fill(0.0);
+            }
+        }
+    }
+}
+
+/// E worlds stepped together.
+#[derive(Debug)]
+pub struct VecEnv {
+    cfg: SimConfig,
+    slots: Vec<Slot>,
+    agents_per_env: usize,
+    pool: Option<rayon::ThreadPool>,
+    /// Step envs in parallel (on `pool`, or on the current pool inside [`VecEnv::in_pool`]).
+    parallel: bool,
+    /// Observations `[E][A][D]` after the last step (of the new episode where one reset).
+    pub obs: Vec<f32>,
+    /// Rewards `[E][A]` of the last step.
+    pub rewards: Vec<f32>,
+    /// Agent done flags `[E][A]` of the last step (1 = terminated or absent slot).
+    pub agent_dones: Vec<u8>,
+    /// Env-level flags `[E]`: the episode ended at the last step by termination / time limit.
+    pub terminated: Vec<u8>,
+    pub truncated: Vec<u8>,
+    /// Episodes that ended at the last step.
+    pub finished: Vec<FinishedEpisode>,
+}
+
+/// A VecEnv construction error.
+#[derive(Debug, thiserror::Error)]
+pub enum VecEnvError {
+    #[error("num_envs must be ≥ 1")]
+    NoEnvs,
+    #[error("agents_per_env must be ≥ 1")]
+    NoAgents,
+    #[error("cannot build the rayon pool: {0}")]
+    Pool(#[from] rayon::ThreadPoolBuildError),
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+}
+
+impl VecEnv {
+    /// Build E envs, each started by `hook(env_idx)`. `threads == 1` steps inline with no pool.
+    pub fn new(cfg: SimConfig, num_envs: usize, agents_per_env: usize, threads: usize, mut hook: impl FnMut(usize) -> EpisodeStart) -> Result<VecEnv, VecEnvError> {
+        cfg.validate()?;
+        if num_envs == 0 {
+            return Err(VecEnvError::NoEnvs);
+        }
+        if agents_per_env == 0 {
+            return Err(VecEnvError::NoAgents);
+        }
+        let pool = if threads > 1 { Some(rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("sim-{i}")).build()?) } else { None };
+        let slots = (0..num_envs)
+            .map(|e| {
+                let s = hook(e);
+                Slot { world: World::new(cfg, &s.init), scratch: ObsScratch::default(), seed: s.seed, collided: false, off_road: false, goal: false, ended: false }
+            })
+            .collect();
+        let d = cfg.obs.dim();
+        let n = num_envs * agents_per_env;
+        let mut v = VecEnv {
+            cfg,
+            slots,
+            agents_per_env,
+            parallel: pool.is_some(),
+            pool,
+            obs: vec![0.0; n * d],
+            rewards: vec![0.0; n],
+            agent_dones: vec![0; n],
+            terminated: vec![0; num_envs],
+            truncated: vec![0; num_envs],
+            finished: Vec::with_capacity(num_envs),
+        };
+        for (slot, obs) in v.slots.iter_mut().zip(v.obs.chunks_mut(agents_per_env * d)) {
+            slot.observe(obs, &cfg);
+        }
+        Ok(v)
+    }
+
+    pub fn num_envs(&self) -> usize {
+        self.slots.len()
+    }
+    pub fn agents_per_env(&self) -> usize {
+        self.agents_per_env
+    }
+    pub fn obs_dim(&self) -> usize {
+        self.cfg.obs.dim()
+    }
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+    pub fn world(&self, env_idx: usize) -> &World {
+        &self.slots[env_idx].world
+    }
+    pub fn seed(&self, env_idx: usize) -> u64 {
+        self.slots[env_idx].seed
+    }
+    /// Controlled agents currently stepped in env `e` (for agent-steps counts).
+    pub fn active_agents(&self, env_idx: usize) -> usize {
+        let w = &self.slots[env_idx].world;
+        w.done.iter().take(self.agents_per_env).filter(|d| !**d).count()
+    }
+
+    /// Run `f` on this env's pool (inline when single-threaded). Stepping from inside avoids
+    /// the pool's job injection, which allocates now and then.
+    pub fn in_pool<R: Send>(&mut self, f: impl FnOnce(&mut VecEnv) -> R + Send) -> R {
+        match self.pool.take() {
+            Some(pool) => {
+                // While inside, `pool` is None and `parallel` stays set, so `step` runs its
+                // parallel loop directly on the current (this) pool.
+                let r = pool.install(|| f(self));
+                self.pool = Some(pool);
+                r
+            }
+            None => f(self),
+        }
+    }
+
+    /// Step every env with `actions` (`[E][A]`), auto-resetting ended episodes via `hook`.
+    pub fn step(&mut self, actions: &[u16], mut hook: impl FnMut(usize) -> EpisodeStart) {
+        let a = self.agents_per_env;
+        let d = self.cfg.obs.dim();
+        assert_eq!(actions.len(), self.slots.len() * a, "actions must be [num_envs][agents_per_env]");
+        let cfg = self.cfg;
+        let work = |(((slot, obs), (rewards, dones)), act): (((&mut Slot, &mut [f32]), (&mut [f32], &mut [u8])), &[u16])| {
+            slot.step_and_observe(act, obs, rewards, dones, &cfg);
+        };
+        let slots = &mut self.slots;
+        let (obs, rewards, dones) = (&mut self.obs, &mut self.rewards, &mut self.agent_dones);
+        let mut par = || {
+            slots
+                .par_iter_mut()
+                .zip(obs.par_chunks_mut(a * d))
+                .zip(rewards.par_chunks_mut(a).zip(dones.par_chunks_mut(a)))
+                .zip(actions.par_chunks(a))
+                .with_min_len(4)
+                .for_each(work)
+        };
+        match (&self.pool, self.parallel) {
+            (Some(pool), _) => pool.install(par),
+            (None, true) => par(),
+            (None, false) => slots.iter_mut().zip(obs.chunks_mut(a * d)).zip(rewards.chunks_mut(a).zip(dones.chunks_mut(a))).zip(actions.chunks(a)).for_each(work),
+        }
+        // Episode ends and resets, in env order (deterministic whatever the thread count).
+        self.finished.clear();
+        for e in 0..self.slots.len() {
+            let slot = &mut self.slots[e];
+            self.terminated[e] = 0;
+            self.truncated[e] = 0;
+            if !slot.ended {
+                continue;
+            }
+            let w = &slot.world;
+            let truncated = w.truncated();
+            self.terminated[e] = (!truncated) as u8;
+            self.truncated[e] = truncated as u8;
+            self.finished.push(FinishedEpisode {
+                env_idx: e,
+                seed: slot.seed,
+                ego_return: w.episode_return[0],
+                length: w.step_idx as u32,
+                collided: slot.collided,
+                off_road: slot.off_road,
+                goal: slot.goal,
+                truncated,
+            });
+            let next = hook(e);
+            slot.start(&next);
+            slot.observe(&mut self.obs[e * a * d..(e + 1) * a * d], &cfg);
+        }
+    }
+}

@@ -1,0 +1,341 @@
+//! One simulated world: episode state as structure-of-arrays over the scene's objects.
+//!
+//! `reset(init)` places every object (controlled agents from their start, the rest from their
+//! warped log); `step(actions)` moves the controlled agents with the bicycle model, replays the
+//! others, then detects collisions, off-road and goals and pays the reward (paper Appendix A).
+//! After warm-up neither allocates: buffers only grow to the largest scene seen.
+
+use super::collision::{DynamicGrid, touches_edge};
+use super::dynamics::{KinState, bicycle_step, decode_action};
+use super::replay::replay;
+use crate::config::{Control, SimConfig};
+use crate::math::Obb;
+use crate::perturb::EpisodeInit;
+use crate::scene::{DT_S, EPISODE_END_STEP, EPISODE_START_STEP, ObjectType, Scene};
+use std::sync::Arc;
+
+/// Controlled steps in an episode (log steps 10 → 90).
+pub const EPISODE_STEPS: usize = EPISODE_END_STEP - EPISODE_START_STEP;
+/// Marks an object that is not a controlled agent.
+pub const NOT_AGENT: u32 = u32::MAX;
+
+/// What a controlled agent hit at a step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct StepEvents {
+    /// Index of the object collided with (vehicle → d_veh, pedestrian/cyclist → d_obj).
+    pub collided_with: Option<u32>,
+    /// The agent's box touches a road edge (d_off).
+    pub off_road: bool,
+    /// The goal was reached (d_goal).
+    pub goal: bool,
+}
+
+impl StepEvents {
+    pub fn d_veh(&self, scene: &Scene) -> bool {
+        self.collided_with.is_some_and(|j| scene.objects.kind[j as usize] == ObjectType::Vehicle)
+    }
+    pub fn d_obj(&self, scene: &Scene) -> bool {
+        self.collided_with.is_some_and(|j| scene.objects.kind[j as usize] != ObjectType::Vehicle)
+    }
+}
+
+/// A world: one scene being simulated.
+#[derive(Debug)]
+pub struct World {
+    pub cfg: SimConfig,
+    pub scene: Arc<Scene>,
+    /// Episode step k (0 at t₀, [`EPISODE_STEPS`] at the end).
+    pub step_idx: usize,
+    // Per object.
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub heading: Vec<f32>,
+    pub vx: Vec<f32>,
+    pub vy: Vec<f32>,
+    pub speed: Vec<f32>,
+    pub present: Vec<bool>,
+    /// Agent index of an object, or [`NOT_AGENT`].
+    pub agent_of: Vec<u32>,
+    /// Objects that overlapped the ego at t₀; ignored in its collision tests.
+    pub ego_ignore: Vec<bool>,
+    clock_dv: Vec<f32>,
+    clock_shift_steps: Vec<f32>,
+    // Per controlled agent; agent 0 is always the ego.
+    pub agents: Vec<u32>,
+    /// Agents that replay their own log instead of acting (the "expert" policy). Cleared by
+    /// `reset`; set it after reset.
+    pub expert: Vec<bool>,
+    pub done: Vec<bool>,
+    pub events: Vec<StepEvents>,
+    pub reward: Vec<f32>,
+    pub episode_return: Vec<f32>,
+    grid: DynamicGrid,
+    max_radius: f32,
+}
+
+impl World {
+    /// A world for `init`, already reset.
+    pub fn new(cfg: SimConfig, init: &EpisodeInit) -> World {
+        let mut w = World {
+            cfg,
+            scene: Arc::clone(&init.scene),
+            step_idx: 0,
+            x: Vec::new(),
+            y: Vec::new(),
+            heading: Vec::new(),
+            vx: Vec::new(),
+            vy: Vec::new(),
+            speed: Vec::new(),
+            present: Vec::new(),
+            agent_of: Vec::new(),
+            ego_ignore: Vec::new(),
+            clock_dv: Vec::new(),
+            clock_shift_steps: Vec::new(),
+            agents: Vec::new(),
+            expert: Vec::new(),
+            done: Vec::new(),
+            events: Vec::new(),
+            reward: Vec::new(),
+            episode_return: Vec::new(),
+            grid: DynamicGrid::default(),
+            max_radius: 0.0,
+        };
+        w.reset(init);
+        w
+    }
+
+    pub fn num_agents(&self) -> usize {
+        self.agents.len()
+    }
+
+    /// The ego's object index.
+    pub fn ego_obj(&self) -> usize {
+        self.scene.sdc_idx
+    }
+
+    /// Box of object `j` at its current state (scaled by `collision_box_scale` when `scaled`).
+    #[inline]
+    pub fn obb(&self, j: usize, scaled: bool) -> Obb {
+        let o = &self.scene.objects;
+        let s = if scaled { self.cfg.collision_box_scale } else { 1.0 };
+        Obb::new(self.x[j], self.y[j], self.heading[j], o.length[j] * s, o.width[j] * s)
+    }
+
+    /// Start a new episode. Allocates only when the scene is larger than any seen before.
+    pub fn reset(&mut self, init: &EpisodeInit) {
+        self.scene = Arc::clone(&init.scene);
+        let scene = Arc::clone(&self.scene);
+        let o = &scene.objects;
+        let n = o.num_objects;
+        for v in [&mut self.x, &mut self.y, &mut self.heading, &mut self.vx, &mut self.vy, &mut self.speed, &mut self.clock_dv, &mut self.clock_shift_steps] {
+            v.clear();
+            v.resize(n, 0.0);
+        }
+        self.present.clear();
+        self.present.resize(n, false);
+        self.ego_ignore.clear();
+        self.ego_ignore.resize(n, false);
+        self.agent_of.clear();
+        self.agent_of.resize(n, NOT_AGENT);
+        self.agents.clear();
+        self.step_idx = 0;
+        self.max_radius = 0.0;
+        for j in 0..n {
+            let (dv, dt_s) = init.perturbation.clock_of(j);
+            self.clock_dv[j] = dv;
+            self.clock_shift_steps[j] = dt_s / DT_S;
+            let r = 0.5 * (o.length[j] * o.length[j] + o.width[j] * o.width[j]).sqrt();
+            self.max_radius = self.max_radius.max(r);
+        }
+        // Agents: the ego first, then (all_vehicles) every controllable vehicle.
+        self.agents.push(scene.sdc_idx as u32);
+        if self.cfg.control == Control::AllVehicles {
+            for j in 0..n {
+                if j != scene.sdc_idx && scene.controllable(j) {
+                    self.agents.push(j as u32);
+                }
+            }
+        }
+        for (a, &j) in self.agents.iter().enumerate() {
+            self.agent_of[j as usize] = a as u32;
+        }
+        for j in 0..n {
+            self.place_log_object(j, 0);
+        }
+        // Controlled agents start from their (log) state at t₀; the ego from the perturbed start.
+        for a in 0..self.agents.len() {
+            let j = self.agents[a] as usize;
+            if a == 0 {
+                let e = init.ego;
+                self.set_kin(j, KinState { x: e.x, y: e.y, heading: e.heading, speed: e.speed });
+                self.present[j] = true;
+            } else {
+                let s = replay(o, j, 0, self.clock_dv[j], self.clock_shift_steps[j]);
+                if let Some(s) = s {
+                    let speed = (s.vx * s.vx + s.vy * s.vy).sqrt();
+                    self.set_kin(j, KinState { x: s.x, y: s.y, heading: s.heading, speed });
+                }
+            }
+        }
+        let na = self.agents.len();
+        self.done.clear();
+        self.done.resize(na, false);
+        self.expert.clear();
+        self.expert.resize(na, false);
+        self.events.clear();
+        self.events.resize(na, StepEvents::default());
+        self.reward.clear();
+        self.reward.resize(na, 0.0);
+        self.episode_return.clear();
+        self.episode_return.resize(na, 0.0);
+        for a in 1..na {
+            if !self.present[self.agents[a] as usize] {
+                self.done[a] = true;
+            }
+        }
+        // Objects overlapping the ego at t₀ are ignored for it (NAVSIM does the same).
+        let ego = scene.sdc_idx;
+        let ego_box = self.obb(ego, true);
+        for j in 0..n {
+            if j != ego && self.present[j] && ego_box.intersects(&self.obb(j, true)) {
+                self.ego_ignore[j] = true;
+            }
+        }
+    }
+
+    #[inline]
+    fn set_kin(&mut self, j: usize, s: KinState) {
+        self.x[j] = s.x;
+        self.y[j] = s.y;
+        self.heading[j] = s.heading;
+        self.speed[j] = s.speed;
+        let (sn, cs) = s.heading.sin_cos();
+        self.vx[j] = s.speed * cs;
+        self.vy[j] = s.speed * sn;
+    }
+
+    #[inline]
+    fn place_log_object(&mut self, j: usize, k: usize) {
+        match replay(&self.scene.objects, j, k, self.clock_dv[j], self.clock_shift_steps[j]) {
+            Some(s) => {
+                self.x[j] = s.x;
+                self.y[j] = s.y;
+                self.heading[j] = s.heading;
+                self.vx[j] = s.vx;
+                self.vy[j] = s.vy;
+                self.speed[j] = (s.vx * s.vx + s.vy * s.vy).sqrt();
+                self.present[j] = true;
+            }
+            None => self.present[j] = false,
+        }
+    }
+
+    /// Has the episode ended (the ego is done in `sdc` mode, every agent in `all_vehicles`
+    /// mode, or time is up)?
+    pub fn is_over(&self) -> bool {
+        self.truncated() || self.terminated()
+    }
+
+    /// Ended by collision or goal of the controlled agents.
+    pub fn terminated(&self) -> bool {
+        match self.cfg.control {
+            Control::Sdc => self.done[0],
+            Control::AllVehicles => self.done.iter().all(|&d| d),
+        }
+    }
+
+    /// Ended by the time limit.
+    pub fn truncated(&self) -> bool {
+        self.step_idx >= EPISODE_STEPS && !self.terminated()
+    }
+
+    /// Advance one step. `actions[a]` drives agent a; done agents ignore theirs.
+    pub fn step(&mut self, actions: &[u16]) {
+        let scene = Arc::clone(&self.scene);
+        let o = &scene.objects;
+        let k = self.step_idx + 1;
+        // 1. Controlled agents.
+        for a in 0..self.agents.len() {
+            self.reward[a] = 0.0;
+            self.events[a] = StepEvents::default();
+            if self.done[a] {
+                continue;
+            }
+            let j = self.agents[a] as usize;
+            if self.expert[a] {
+                // The expert replays the agent's own unperturbed log.
+                match replay(o, j, k, 0.0, 0.0) {
+                    Some(s) => {
+                        self.x[j] = s.x;
+                        self.y[j] = s.y;
+                        self.heading[j] = s.heading;
+                        self.vx[j] = s.vx;
+                        self.vy[j] = s.vy;
+                        self.speed[j] = (s.vx * s.vx + s.vy * s.vy).sqrt();
+                    }
+                    None => self.done[a] = true,
+                }
+                continue;
+            }
+            let (acc, steer) = decode_action(actions.get(a).copied().unwrap_or(0));
+            let mut s = KinState { x: self.x[j], y: self.y[j], heading: self.heading[j], speed: self.speed[j] };
+            bicycle_step(&mut s, acc, steer, o.length[j]);
+            self.set_kin(j, s);
+        }
+        // 2. Logged objects on their warped clocks.
+        for j in 0..o.num_objects {
+            if self.agent_of[j] == NOT_AGENT {
+                self.place_log_object(j, k);
+            }
+        }
+        self.step_idx = k;
+        // 3. Events.
+        self.grid.rebuild(&self.x, &self.y, &self.present);
+        let rw = self.cfg.reward;
+        for a in 0..self.agents.len() {
+            if self.done[a] {
+                continue;
+            }
+            let j = self.agents[a] as usize;
+            let me = self.obb(j, true);
+            let reach = me.radius() + self.max_radius * self.cfg.collision_box_scale;
+            let mut hit: Option<u32> = None;
+            let is_ego = a == 0;
+            let (present, ignore) = (&self.present, &self.ego_ignore);
+            let (xs, ys, hs) = (&self.x, &self.y, &self.heading);
+            let scale = self.cfg.collision_box_scale;
+            self.grid.for_each_near(me.cx, me.cy, reach, |i| {
+                if hit.is_some() || i == j || !present[i] || (is_ego && ignore[i]) {
+                    return;
+                }
+                let other = Obb::new(xs[i], ys[i], hs[i], o.length[i] * scale, o.width[i] * scale);
+                if me.intersects(&other) {
+                    hit = Some(i as u32);
+                }
+            });
+            let off_road = touches_edge(&scene.map, &self.obb(j, false));
+            let (gx, gy) = (o.goal_x[j] - self.x[j], o.goal_y[j] - self.y[j]);
+            let goal = hit.is_none() && gx * gx + gy * gy < self.cfg.goal_radius_m * self.cfg.goal_radius_m;
+            let mut r = 0.0;
+            if hit.is_some() {
+                r += rw.collision;
+            }
+            if off_road {
+                r += rw.off_road;
+            }
+            if goal {
+                r += rw.goal;
+            }
+            self.events[a] = StepEvents { collided_with: hit, off_road, goal };
+            self.reward[a] = r;
+            self.episode_return[a] += r;
+        }
+        // 4. Collided or arrived agents are removed and their episode ends.
+        for a in 0..self.agents.len() {
+            if !self.done[a] && (self.events[a].collided_with.is_some() || self.events[a].goal) {
+                self.done[a] = true;
+                self.present[self.agents[a] as usize] = false;
+            }
+        }
+    }
+}

@@ -1,0 +1,60 @@
+//! Log replay on a warped clock (ARCHITECTURE §3).
+//!
+//! Object i at episode step k (time t = t₀ + k·dt) is the log interpolated at log time
+//! τ = t₀ + (t − t₀ − δt_i)·(1 + δv_i), with velocity scaled by (1 + δv_i). *(Ours, made
+//! precise:)* the object is present only while τ lies in its valid span clipped to start at t₀
+//! — a positive δt therefore keeps it absent for exactly δt/dt steps — and both log frames
+//! around τ are valid. All arithmetic is in log-step units, so with δ = 0 the replay hits log
+//! frames exactly and reproduces the log bit for bit.
+
+use crate::scene::{EPISODE_START_STEP, LOG_STEPS, ObjectLogs};
+
+/// Replayed state of one object.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ReplayState {
+    pub x: f32,
+    pub y: f32,
+    pub heading: f32,
+    pub vx: f32,
+    pub vy: f32,
+}
+
+/// Log time (in log steps) of episode step `k` for an object with speed scale `dv` and spawn
+/// shift `dt_steps` (= δt / dt).
+#[inline]
+pub fn warped_log_step(k: usize, dv: f32, dt_steps: f32) -> f32 {
+    EPISODE_START_STEP as f32 + (k as f32 - dt_steps) * (1.0 + dv)
+}
+
+/// Replay object `obj` at episode step `k`. `None` when absent.
+#[inline]
+pub fn replay(logs: &ObjectLogs, obj: usize, k: usize, dv: f32, dt_steps: f32) -> Option<ReplayState> {
+    let tau = warped_log_step(k, dv, dt_steps);
+    if !(EPISODE_START_STEP as f32..=(LOG_STEPS - 1) as f32).contains(&tau) {
+        return None;
+    }
+    let i0 = tau.floor() as usize;
+    let frac = tau - i0 as f32;
+    let base = obj * LOG_STEPS;
+    let a = base + i0;
+    if !logs.valid[a] {
+        return None;
+    }
+    let scale = 1.0 + dv;
+    if frac == 0.0 || i0 + 1 >= LOG_STEPS {
+        return Some(ReplayState { x: logs.x[a], y: logs.y[a], heading: logs.heading[a], vx: logs.vx[a] * scale, vy: logs.vy[a] * scale });
+    }
+    let b = a + 1;
+    if !logs.valid[b] {
+        return None;
+    }
+    let lerp = |p: f32, q: f32| p + (q - p) * frac;
+    let dh = crate::math::wrap_angle(logs.heading[b] - logs.heading[a]);
+    Some(ReplayState {
+        x: lerp(logs.x[a], logs.x[b]),
+        y: lerp(logs.y[a], logs.y[b]),
+        heading: crate::math::wrap_angle(logs.heading[a] + dh * frac),
+        vx: lerp(logs.vx[a], logs.vx[b]) * scale,
+        vy: lerp(logs.vy[a], logs.vy[b]) * scale,
+    })
+}
