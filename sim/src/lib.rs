@@ -6,10 +6,13 @@
 //! step threat c_t and rollout threat ξ ([`threat`]), per-episode safety metrics ([`metrics`])
 //! and rendering ([`render`]). See ARCHITECTURE §3–§6.
 
+#![forbid(unsafe_code)]
+
 pub mod config;
 pub mod map;
 pub mod math;
 pub mod perturb;
+pub mod render;
 pub mod rng;
 pub mod scene;
 pub mod testkit;

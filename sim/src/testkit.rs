@@ -1,7 +1,10 @@
 //! Hand-made scenes for tests (this crate's and downstream crates'): a straight two-lane road
 //! along +x with road edges at y = ±`half_road_m`, and vehicles on constant-speed logs.
 
+use crate::perturb::{EgoPerturbation, ObjectPerturbation, Perturbation, apply};
 use crate::scene::{LOG_STEPS, ObjectRecord, Point, RoadRecord, SceneFile};
+use crate::{EpisodeInit, Scene};
+use std::sync::Arc;
 
 /// A vehicle on a constant-velocity log along +x.
 #[derive(Clone, Copy, Debug)]
@@ -74,3 +77,24 @@ pub fn compile(file: &SceneFile) -> std::sync::Arc<crate::Scene> {
         Err(e) => panic!("test scene does not compile: {e}"),
     }
 }
+
+/// A mix of episode starts: two hand-made scenes, with and without a perturbation, plus one
+/// real WOMD scene where `../shared/data` is present.
+pub fn sample_inits() -> Vec<EpisodeInit> {
+    let mut v = Vec::new();
+    let a = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(30.0, 0.0, 6.0), Car::at(10.0, 3.5, 12.0), Car::at(-20.0, 0.0, 14.0)], 5.5));
+    let b = compile(&straight_road(&[Car::at(0.0, 0.0, 5.0), Car::at(15.0, 0.0, 0.0), Car::at(40.0, -3.0, 8.0)], 5.0));
+    for s in [&a, &b] {
+        v.push(apply(s, &Perturbation::ZERO).expect("test perturbation applies"));
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.4, dt_s: -0.5 }], EgoPerturbation { ds_m: 1.0, dd_m: 0.5, dpsi_rad: 0.05, dv_mps: 1.0 }).expect("test perturbation applies");
+        v.push(apply(s, &z).expect("test perturbation applies"));
+    }
+    let real = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples/tfrecord-00000-of-01000_222.json");
+    if let Ok(s) = Scene::load(&real, Default::default()) {
+        v.push(apply(&Arc::new(s), &Perturbation::ZERO).expect("test perturbation applies"));
+    } else {
+        eprintln!("note: real scene not found at {}; using generated test scenes only", real.display());
+    }
+    v
+}
+

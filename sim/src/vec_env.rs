@@ -47,6 +47,8 @@ struct Slot {
 
 impl Slot {
     fn start(&mut self, s: &EpisodeStart) {
+        let scene = &s.init.scene;
+        self.scratch.reserve(scene.objects.num_objects, scene.map.segments.len());
         self.world.reset(&s.init);
         self.seed = s.seed;
         self.collided = false;
@@ -186,6 +188,15 @@ impl VecEnv {
     pub fn active_agents(&self, env_idx: usize) -> usize {
         let w = &self.slots[env_idx].world;
         w.done.iter().take(self.agents_per_env).filter(|d| !**d).count()
+    }
+
+    /// Reserve room in every env for scenes of up to `num_objects` objects and `num_segments`
+    /// road segments, so that auto-resets never allocate.
+    pub fn reserve(&mut self, num_objects: usize, num_segments: usize) {
+        for s in &mut self.slots {
+            s.world.reserve(num_objects);
+            s.scratch.reserve(num_objects, num_segments);
+        }
     }
 
     /// Run `f` on this env's pool (inline when single-threaded). Stepping from inside avoids

@@ -79,6 +79,11 @@ fn bucket(cx: i32, cy: i32) -> usize {
 }
 
 impl DynamicGrid {
+    pub fn reserve(&mut self, num_objects: usize) {
+        self.items.reserve(num_objects.saturating_sub(self.items.len()));
+        self.keys.reserve(num_objects.saturating_sub(self.keys.len()));
+    }
+
     /// Rebuild from object centres; `present[i] == false` objects are left out.
     pub fn rebuild(&mut self, x: &[f32], y: &[f32], present: &[bool]) {
         self.start = [0; BUCKETS + 1];

@@ -16,6 +16,8 @@ use std::sync::Arc;
 
 /// Controlled steps in an episode (log steps 10 → 90).
 pub const EPISODE_STEPS: usize = EPISODE_END_STEP - EPISODE_START_STEP;
+/// Objects every world reserves room for at construction.
+pub const MIN_CAPACITY: usize = 128;
 /// Marks an object that is not a controlled agent.
 pub const NOT_AGENT: u32 = u32::MAX;
 
@@ -100,6 +102,7 @@ impl World {
             grid: DynamicGrid::default(),
             max_radius: 0.0,
         };
+        w.reserve(MIN_CAPACITY);
         w.reset(init);
         w
     }
@@ -121,7 +124,23 @@ impl World {
         Obb::new(self.x[j], self.y[j], self.heading[j], o.length[j] * s, o.width[j] * s)
     }
 
-    /// Start a new episode. Allocates only when the scene is larger than any seen before.
+    /// Reserve room for scenes of up to `num_objects` objects, so later resets never allocate.
+    pub fn reserve(&mut self, num_objects: usize) {
+        for v in [&mut self.x, &mut self.y, &mut self.heading, &mut self.vx, &mut self.vy, &mut self.speed, &mut self.clock_dv, &mut self.clock_shift_steps] {
+            v.reserve(num_objects.saturating_sub(v.len()));
+        }
+        for v in [&mut self.present, &mut self.ego_ignore, &mut self.expert, &mut self.done] {
+            v.reserve(num_objects.saturating_sub(v.len()));
+        }
+        self.agent_of.reserve(num_objects.saturating_sub(self.agent_of.len()));
+        self.agents.reserve(num_objects.saturating_sub(self.agents.len()));
+        self.events.reserve(num_objects.saturating_sub(self.events.len()));
+        self.reward.reserve(num_objects.saturating_sub(self.reward.len()));
+        self.episode_return.reserve(num_objects.saturating_sub(self.episode_return.len()));
+        self.grid.reserve(num_objects);
+    }
+
+    /// Start a new episode. Allocates only when the scene is larger than any reserved or seen.
     pub fn reset(&mut self, init: &EpisodeInit) {
         self.scene = Arc::clone(&init.scene);
         let scene = Arc::clone(&self.scene);

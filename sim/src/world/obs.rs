@@ -21,6 +21,14 @@ pub struct ObsScratch {
     cand: Vec<(f32, u32)>,
 }
 
+impl ObsScratch {
+    /// Room for a scene of `num_objects` objects and `num_segments` road segments.
+    pub fn reserve(&mut self, num_objects: usize, num_segments: usize) {
+        let n = num_objects.max(num_segments);
+        self.cand.reserve(n.saturating_sub(self.cand.len()));
+    }
+}
+
 #[inline]
 fn select_nearest(cand: &mut [(f32, u32)], n: usize) -> usize {
     if cand.len() > n {
