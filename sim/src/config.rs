@@ -59,7 +59,14 @@ impl ObsLayout {
     /// snapshots so a snapshot for another layout is refused.
     pub fn hash(&self) -> u64 {
         let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for v in [1u64, Self::EGO_DIM as u64, Self::PARTNER_DIM as u64, Self::ROAD_DIM as u64, self.num_partners as u64, self.num_roads as u64] {
+        for v in [
+            1u64,
+            Self::EGO_DIM as u64,
+            Self::PARTNER_DIM as u64,
+            Self::ROAD_DIM as u64,
+            self.num_partners as u64,
+            self.num_roads as u64,
+        ] {
             for b in v.to_le_bytes() {
                 h ^= b as u64;
                 h = h.wrapping_mul(0x100_0000_01b3);
@@ -111,7 +118,13 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        SimConfig { control: Control::Sdc, obs: ObsLayout::DEFAULT, collision_box_scale: 1.0, goal_radius_m: crate::world::GOAL_RADIUS_M, reward: RewardConfig::default() }
+        SimConfig {
+            control: Control::Sdc,
+            obs: ObsLayout::DEFAULT,
+            collision_box_scale: 1.0,
+            goal_radius_m: crate::world::GOAL_RADIUS_M,
+            reward: RewardConfig::default(),
+        }
     }
 }
 
@@ -136,7 +149,11 @@ impl SimConfig {
         if !(self.goal_radius_m > 0.0 && self.goal_radius_m.is_finite()) {
             errs.push(format!("goal_radius_m must be positive, got {}", self.goal_radius_m));
         }
-        for (k, v) in [("reward.collision", self.reward.collision), ("reward.off_road", self.reward.off_road), ("reward.goal", self.reward.goal)] {
+        for (k, v) in [
+            ("reward.collision", self.reward.collision),
+            ("reward.off_road", self.reward.off_road),
+            ("reward.goal", self.reward.goal),
+        ] {
             if !v.is_finite() {
                 errs.push(format!("{k} must be finite, got {v}"));
             }

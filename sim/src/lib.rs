@@ -8,14 +8,20 @@
 
 #![forbid(unsafe_code)]
 
+pub mod bench;
 pub mod config;
+pub mod generate;
 pub mod map;
 pub mod math;
+pub mod metrics;
 pub mod perturb;
 pub mod render;
 pub mod rng;
+pub mod rollout;
 pub mod scene;
+pub mod source;
 pub mod testkit;
+pub mod threat;
 pub mod vec_env;
 pub mod world;
 

@@ -190,10 +190,14 @@ impl RoadMap {
         }
         let pad = 60.0;
         let bounds = [bounds[0] - pad, bounds[1] - pad, bounds[2] + pad, bounds[3] + pad];
-        let centre_boxes: Vec<[f32; 4]> = (0..segments.len()).map(|i| [segments.cx[i], segments.cy[i], segments.cx[i], segments.cy[i]]).collect();
+        let centre_boxes: Vec<[f32; 4]> =
+            (0..segments.len()).map(|i| [segments.cx[i], segments.cy[i], segments.cx[i], segments.cy[i]]).collect();
         let segment_grid = Grid::build(bounds, &centre_boxes);
         let h = EDGE_HALF_WIDTH_M;
-        let edge_boxes: Vec<[f32; 4]> = edges.iter().map(|(a, b)| [a[0].min(b[0]) - h, a[1].min(b[1]) - h, a[0].max(b[0]) + h, a[1].max(b[1]) + h]).collect();
+        let edge_boxes: Vec<[f32; 4]> = edges
+            .iter()
+            .map(|(a, b)| [a[0].min(b[0]) - h, a[1].min(b[1]) - h, a[0].max(b[0]) + h, a[1].max(b[1]) + h])
+            .collect();
         let edge_grid = Grid::build(bounds, &edge_boxes);
         RoadMap { polylines, segments, edges, segment_grid, edge_grid, bounds }
     }
@@ -213,11 +217,17 @@ mod tests {
 
     #[test]
     fn long_segments_are_split_and_gridded() {
-        let map = RoadMap::build(vec![Polyline { kind: RoadType::RoadEdge, id: 0, points: vec![[0.0, 0.0], [50.0, 0.0]] }], [0.0; 4]);
+        let map = RoadMap::build(
+            vec![Polyline { kind: RoadType::RoadEdge, id: 0, points: vec![[0.0, 0.0], [50.0, 0.0]] }],
+            [0.0; 4],
+        );
         assert_eq!(map.segments.len(), 10);
         assert!(map.segments.half_len.iter().all(|&h| (h - 2.5).abs() < 1e-5));
         assert_eq!(map.edges.len(), 1);
-        let total: usize = (0..map.segment_grid.ny).flat_map(|y| (0..map.segment_grid.nx).map(move |x| (x, y))).map(|(x, y)| map.segment_grid.cell(x, y).len()).sum();
+        let total: usize = (0..map.segment_grid.ny)
+            .flat_map(|y| (0..map.segment_grid.nx).map(move |x| (x, y)))
+            .map(|(x, y)| map.segment_grid.cell(x, y).len())
+            .sum();
         assert_eq!(total, 10);
     }
 }

@@ -12,7 +12,18 @@ use parry2d::shape::{Cuboid, Segment};
 /// Wrap an angle to (−π, π].
 #[inline]
 pub fn wrap_angle(a: f32) -> f32 {
-    let two_pi = std::f32::consts::TAU;
+    use std::f32::consts::{PI, TAU};
+    // Fast path: one add or subtract covers every angle the dynamics produce.
+    if a > -PI && a <= PI {
+        return a;
+    }
+    if a > PI && a <= PI + TAU {
+        return a - TAU;
+    }
+    if a <= -PI && a > -PI - TAU {
+        return a + TAU;
+    }
+    let two_pi = TAU;
     let mut r = a % two_pi;
     if r > std::f32::consts::PI {
         r -= two_pi;
@@ -135,7 +146,10 @@ mod tests {
         for a in [-10.0f32, -3.2, 0.0, 3.2, 7.0, 100.0] {
             let w = wrap_angle(a);
             assert!(w > -std::f32::consts::PI - 1e-6 && w <= std::f32::consts::PI + 1e-6);
-            assert!(((w - a) / std::f32::consts::TAU).fract().abs() < 1e-4 || ((w - a) / std::f32::consts::TAU).fract().abs() > 1.0 - 1e-4);
+            assert!(
+                ((w - a) / std::f32::consts::TAU).fract().abs() < 1e-4
+                    || ((w - a) / std::f32::consts::TAU).fract().abs() > 1.0 - 1e-4
+            );
         }
     }
 

@@ -46,7 +46,12 @@ pub struct EgoPerturbation {
 
 impl EgoPerturbation {
     fn scaled(self, f: f32) -> EgoPerturbation {
-        EgoPerturbation { ds_m: self.ds_m * f, dd_m: self.dd_m * f, dpsi_rad: self.dpsi_rad * f, dv_mps: self.dv_mps * f }
+        EgoPerturbation {
+            ds_m: self.ds_m * f,
+            dd_m: self.dd_m * f,
+            dpsi_rad: self.dpsi_rad * f,
+            dv_mps: self.dv_mps * f,
+        }
     }
     pub fn is_zero(&self) -> bool {
         *self == EgoPerturbation::default()
@@ -101,7 +106,11 @@ pub enum PerturbError {
 
 impl Perturbation {
     /// The zero perturbation: the original scene.
-    pub const ZERO: Perturbation = Perturbation { selected: [ObjectPerturbation { obj: 0, dv: 0.0, dt_s: 0.0 }; MAX_SELECTED], num_selected: 0, ego: EgoPerturbation { ds_m: 0.0, dd_m: 0.0, dpsi_rad: 0.0, dv_mps: 0.0 } };
+    pub const ZERO: Perturbation = Perturbation {
+        selected: [ObjectPerturbation { obj: 0, dv: 0.0, dt_s: 0.0 }; MAX_SELECTED],
+        num_selected: 0,
+        ego: EgoPerturbation { ds_m: 0.0, dd_m: 0.0, dpsi_rad: 0.0, dv_mps: 0.0 },
+    };
 
     pub fn new(objects: &[ObjectPerturbation], ego: EgoPerturbation) -> Result<Perturbation, PerturbError> {
         if objects.len() > MAX_SELECTED {
@@ -123,7 +132,9 @@ impl Perturbation {
             }
             p.selected[i] = *o;
         }
-        for (k, v) in [("ego.ds_m", ego.ds_m), ("ego.dd_m", ego.dd_m), ("ego.dpsi_rad", ego.dpsi_rad), ("ego.dv_mps", ego.dv_mps)] {
+        for (k, v) in
+            [("ego.ds_m", ego.ds_m), ("ego.dd_m", ego.dd_m), ("ego.dpsi_rad", ego.dpsi_rad), ("ego.dv_mps", ego.dv_mps)]
+        {
             if !v.is_finite() {
                 return Err(PerturbError::NonFinite(k.into()));
             }
@@ -202,10 +213,10 @@ fn start_overlaps(scene: &Scene, p: &Perturbation, start: &EgoStart) -> bool {
             continue;
         }
         let (dv, dt) = p.clock_of(j);
-        if let Some(s) = replay(o, j, 0, dv, dt / crate::scene::DT_S) {
-            if ego.intersects(&Obb::new(s.x, s.y, s.heading, o.length[j], o.width[j])) {
-                return true;
-            }
+        if let Some(s) = replay(o, j, 0, dv, dt / crate::scene::DT_S)
+            && ego.intersects(&Obb::new(s.x, s.y, s.heading, o.length[j], o.width[j]))
+        {
+            return true;
         }
     }
     crate::world::collision::touches_edge(&scene.map, &ego)
@@ -260,7 +271,8 @@ mod tests {
         let scene = lead_scene();
         let cfg = SimConfig::default();
         let mut w0 = World::new(cfg, &apply(&scene, &Perturbation::ZERO).unwrap());
-        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.5, dt_s: 0.0 }], EgoPerturbation::default()).unwrap();
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.5, dt_s: 0.0 }], EgoPerturbation::default())
+            .unwrap();
         let mut w1 = World::new(cfg, &apply(&scene, &z).unwrap());
         let keep = crate::world::dynamics::encode_action(0.0, 0.0);
         for _ in 0..30 {
@@ -275,7 +287,8 @@ mod tests {
     #[test]
     fn spawn_shift_keeps_object_absent_for_exactly_10_steps() {
         let scene = lead_scene();
-        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.0, dt_s: 1.0 }], EgoPerturbation::default()).unwrap();
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.0, dt_s: 1.0 }], EgoPerturbation::default())
+            .unwrap();
         let mut w = World::new(SimConfig::default(), &apply(&scene, &z).unwrap());
         let mut absent = 0;
         let mut first_present = None;
@@ -331,13 +344,21 @@ mod tests {
     #[test]
     fn bad_perturbations_are_refused() {
         let scene = lead_scene();
-        let z = Perturbation::new(&[ObjectPerturbation { obj: 9, dv: 0.0, dt_s: 0.0 }], EgoPerturbation::default()).unwrap();
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 9, dv: 0.0, dt_s: 0.0 }], EgoPerturbation::default())
+            .unwrap();
         assert!(matches!(apply(&scene, &z), Err(PerturbError::NoSuchObject { obj: 9, .. })));
-        assert!(Perturbation::new(&[ObjectPerturbation { obj: 1, dv: f32::NAN, dt_s: 0.0 }], EgoPerturbation::default()).is_err());
-        assert!(Perturbation::new(&[ObjectPerturbation { obj: 1, dv: -1.0, dt_s: 0.0 }], EgoPerturbation::default()).is_err());
+        assert!(
+            Perturbation::new(&[ObjectPerturbation { obj: 1, dv: f32::NAN, dt_s: 0.0 }], EgoPerturbation::default())
+                .is_err()
+        );
+        assert!(
+            Perturbation::new(&[ObjectPerturbation { obj: 1, dv: -1.0, dt_s: 0.0 }], EgoPerturbation::default())
+                .is_err()
+        );
         let json = r#"{"objects":[{"obj":1,"dv":0.5},{"obj":1,"dv":0.1}]}"#;
         assert!(serde_json::from_str::<Perturbation>(json).is_err());
-        let ok: Perturbation = serde_json::from_str(r#"{"objects":[{"obj":1,"dv":0.5,"dt_s":1.0}],"ego":{"ds_m":1.0}}"#).unwrap();
+        let ok: Perturbation =
+            serde_json::from_str(r#"{"objects":[{"obj":1,"dv":0.5,"dt_s":1.0}],"ego":{"ds_m":1.0}}"#).unwrap();
         assert_eq!(ok.objects().len(), 1);
         assert_eq!(ok.ego.ds_m, 1.0);
         let back: Perturbation = serde_json::from_str(&serde_json::to_string(&ok).unwrap()).unwrap();

@@ -30,7 +30,9 @@ pub fn straight_road(cars: &[Car], half_road_m: f64) -> SceneFile {
         .iter()
         .enumerate()
         .map(|(i, c)| {
-            let pos: Vec<Point> = (0..LOG_STEPS).map(|t| Point { x: c.x0 + c.speed_mps * t as f64 * 0.1, y: c.y, z: Some(0.0) }).collect();
+            let pos: Vec<Point> = (0..LOG_STEPS)
+                .map(|t| Point { x: c.x0 + c.speed_mps * t as f64 * 0.1, y: c.y, z: Some(0.0) })
+                .collect();
             let goal = pos[LOG_STEPS - 1];
             ObjectRecord {
                 position: pos,
@@ -82,14 +84,22 @@ pub fn compile(file: &SceneFile) -> std::sync::Arc<crate::Scene> {
 /// real WOMD scene where `../shared/data` is present.
 pub fn sample_inits() -> Vec<EpisodeInit> {
     let mut v = Vec::new();
-    let a = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(30.0, 0.0, 6.0), Car::at(10.0, 3.5, 12.0), Car::at(-20.0, 0.0, 14.0)], 5.5));
+    let a = compile(&straight_road(
+        &[Car::at(0.0, 0.0, 10.0), Car::at(30.0, 0.0, 6.0), Car::at(10.0, 3.5, 12.0), Car::at(-20.0, 0.0, 14.0)],
+        5.5,
+    ));
     let b = compile(&straight_road(&[Car::at(0.0, 0.0, 5.0), Car::at(15.0, 0.0, 0.0), Car::at(40.0, -3.0, 8.0)], 5.0));
     for s in [&a, &b] {
         v.push(apply(s, &Perturbation::ZERO).expect("test perturbation applies"));
-        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.4, dt_s: -0.5 }], EgoPerturbation { ds_m: 1.0, dd_m: 0.5, dpsi_rad: 0.05, dv_mps: 1.0 }).expect("test perturbation applies");
+        let z = Perturbation::new(
+            &[ObjectPerturbation { obj: 1, dv: 0.4, dt_s: -0.5 }],
+            EgoPerturbation { ds_m: 1.0, dd_m: 0.5, dpsi_rad: 0.05, dv_mps: 1.0 },
+        )
+        .expect("test perturbation applies");
         v.push(apply(s, &z).expect("test perturbation applies"));
     }
-    let real = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples/tfrecord-00000-of-01000_222.json");
+    let real = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/gpudrive_examples/tfrecord-00000-of-01000_222.json");
     if let Ok(s) = Scene::load(&real, Default::default()) {
         v.push(apply(&Arc::new(s), &Perturbation::ZERO).expect("test perturbation applies"));
     } else {
@@ -97,4 +107,3 @@ pub fn sample_inits() -> Vec<EpisodeInit> {
     }
     v
 }
-

@@ -33,6 +33,9 @@ pub struct FinishedEpisode {
     pub truncated: bool,
 }
 
+/// One env's share of a step: (((slot, obs), (rewards, dones)), actions).
+type StepItem<'a> = (((&'a mut Slot, &'a mut [f32]), (&'a mut [f32], &'a mut [u8])), &'a [u16]);
+
 /// One env slot: the world, scratch and per-episode bookkeeping.
 #[derive(Debug)]
 struct Slot {
@@ -49,6 +52,7 @@ impl Slot {
     fn start(&mut self, s: &EpisodeStart) {
         let scene = &s.init.scene;
         self.scratch.reserve(scene.objects.num_objects, scene.map.segments.len());
+        self.scratch.invalidate();
         self.world.reset(&s.init);
         self.seed = s.seed;
         self.collided = false;
@@ -57,7 +61,14 @@ impl Slot {
         self.ended = false;
     }
 
-    fn step_and_observe(&mut self, actions: &[u16], obs: &mut [f32], rewards: &mut [f32], dones: &mut [u8], cfg: &SimConfig) {
+    fn step_and_observe(
+        &mut self,
+        actions: &[u16],
+        obs: &mut [f32],
+        rewards: &mut [f32],
+        dones: &mut [u8],
+        cfg: &SimConfig,
+    ) {
         let w = &mut self.world;
         w.step(actions);
         let e = w.events[0];
@@ -130,7 +141,13 @@ pub enum VecEnvError {
 
 impl VecEnv {
     /// Build E envs, each started by `hook(env_idx)`. `threads == 1` steps inline with no pool.
-    pub fn new(cfg: SimConfig, num_envs: usize, agents_per_env: usize, threads: usize, mut hook: impl FnMut(usize) -> EpisodeStart) -> Result<VecEnv, VecEnvError> {
+    pub fn new(
+        cfg: SimConfig,
+        num_envs: usize,
+        agents_per_env: usize,
+        threads: usize,
+        mut hook: impl FnMut(usize) -> EpisodeStart,
+    ) -> Result<VecEnv, VecEnvError> {
         cfg.validate()?;
         if num_envs == 0 {
             return Err(VecEnvError::NoEnvs);
@@ -138,11 +155,23 @@ impl VecEnv {
         if agents_per_env == 0 {
             return Err(VecEnvError::NoAgents);
         }
-        let pool = if threads > 1 { Some(rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("sim-{i}")).build()?) } else { None };
+        let pool = if threads > 1 {
+            Some(rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("sim-{i}")).build()?)
+        } else {
+            None
+        };
         let slots = (0..num_envs)
             .map(|e| {
                 let s = hook(e);
-                Slot { world: World::new(cfg, &s.init), scratch: ObsScratch::default(), seed: s.seed, collided: false, off_road: false, goal: false, ended: false }
+                Slot {
+                    world: World::new(cfg, &s.init),
+                    scratch: ObsScratch::default(),
+                    seed: s.seed,
+                    collided: false,
+                    off_road: false,
+                    goal: false,
+                    ended: false,
+                }
             })
             .collect();
         let d = cfg.obs.dim();
@@ -196,6 +225,7 @@ impl VecEnv {
         for s in &mut self.slots {
             s.world.reserve(num_objects);
             s.scratch.reserve(num_objects, num_segments);
+            s.scratch.reserve_agents(self.agents_per_env);
         }
     }
 
@@ -220,7 +250,7 @@ impl VecEnv {
         let d = self.cfg.obs.dim();
         assert_eq!(actions.len(), self.slots.len() * a, "actions must be [num_envs][agents_per_env]");
         let cfg = self.cfg;
-        let work = |(((slot, obs), (rewards, dones)), act): (((&mut Slot, &mut [f32]), (&mut [f32], &mut [u8])), &[u16])| {
+        let work = |(((slot, obs), (rewards, dones)), act): StepItem<'_>| {
             slot.step_and_observe(act, obs, rewards, dones, &cfg);
         };
         let slots = &mut self.slots;
@@ -237,7 +267,12 @@ impl VecEnv {
         match (&self.pool, self.parallel) {
             (Some(pool), _) => pool.install(par),
             (None, true) => par(),
-            (None, false) => slots.iter_mut().zip(obs.chunks_mut(a * d)).zip(rewards.chunks_mut(a).zip(dones.chunks_mut(a))).zip(actions.chunks(a)).for_each(work),
+            (None, false) => slots
+                .iter_mut()
+                .zip(obs.chunks_mut(a * d))
+                .zip(rewards.chunks_mut(a).zip(dones.chunks_mut(a)))
+                .zip(actions.chunks(a))
+                .for_each(work),
         }
         // Episode ends and resets, in env order (deterministic whatever the thread count).
         self.finished.clear();

@@ -19,10 +19,7 @@ static ALLOCS: AtomicU64 = AtomicU64::new(0);
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         if COUNTING.load(Ordering::Relaxed) {
-            if ALLOCS.fetch_add(1, Ordering::Relaxed) == 0 && std::env::var_os("ALLOC_TRACE").is_some() {
-                COUNTING.store(false, Ordering::SeqCst);
-                eprintln!("{}", std::backtrace::Backtrace::force_capture());
-            }
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
@@ -33,10 +30,7 @@ unsafe impl GlobalAlloc for Counting {
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         if COUNTING.load(Ordering::Relaxed) {
-            if ALLOCS.fetch_add(1, Ordering::Relaxed) == 0 && std::env::var_os("ALLOC_TRACE").is_some() {
-                COUNTING.store(false, Ordering::SeqCst);
-                eprintln!("{}", std::backtrace::Backtrace::force_capture());
-            }
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as the caller's.
         unsafe { System.realloc(ptr, layout, new_size) }

@@ -21,7 +21,9 @@ fn data_dir() -> Option<PathBuf> {
 
 fn real_files(dir: &std::path::Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map(|rd| rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e == "json")).collect())
+        .map(|rd| {
+            rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e == "json")).collect()
+        })
         .unwrap_or_default();
     v.sort();
     v
@@ -39,7 +41,8 @@ fn every_real_scene_loads_and_round_trips_exactly() {
         assert!(!scene.map.segments.is_empty());
         assert!(scene.skipped.driveways > 0 || f.to_string_lossy().contains("_407"));
         let text = raw.to_json_string();
-        let back = parse_scene("roundtrip.json", text.as_bytes(), LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+        let back =
+            parse_scene("roundtrip.json", text.as_bytes(), LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(back, raw, "{}: load → write → load is not exact", f.display());
         // Centred coordinates are small even though the raw ones are thousands of metres.
         let o = &scene.objects;
@@ -48,7 +51,10 @@ fn every_real_scene_loads_and_round_trips_exactly() {
     }
 }
 
-fn corrupt(dir: &std::path::Path, edit: impl FnOnce(&mut String)) -> (String, Result<tpsp_sim::scene::SceneFile, SceneError>) {
+fn corrupt(
+    dir: &std::path::Path,
+    edit: impl FnOnce(&mut String),
+) -> (String, Result<tpsp_sim::scene::SceneFile, SceneError>) {
     let name = "tfrecord-00000-of-01000_4.json";
     let mut text = std::fs::read_to_string(dir.join(name)).unwrap_or_else(|e| panic!("{e}"));
     edit(&mut text);

@@ -1,6 +1,5 @@
 //! VecEnv: bit-identical results on 1 and 2 threads, and identical reruns.
 
-
 use tpsp_sim::rng::Rng;
 use tpsp_sim::testkit::sample_inits;
 use tpsp_sim::vec_env::{EpisodeStart, VecEnv};
@@ -54,4 +53,3 @@ fn two_threads_match_serial_bit_for_bit() {
         same(&serial, &run(cfg, 1, agents, 200));
     }
 }
-

@@ -59,7 +59,11 @@ impl<'a> Walker<'a> {
         SceneError::field(self.file, p.trim_start_matches('.').to_string(), msg)
     }
 
-    fn with<T>(&mut self, seg: std::fmt::Arguments<'_>, f: impl FnOnce(&mut Self) -> Result<T, SceneError>) -> Result<T, SceneError> {
+    fn with<T>(
+        &mut self,
+        seg: std::fmt::Arguments<'_>,
+        f: impl FnOnce(&mut Self) -> Result<T, SceneError>,
+    ) -> Result<T, SceneError> {
         let len = self.path.len();
         let _ = self.path.write_fmt(seg);
         let r = f(self);
@@ -81,7 +85,9 @@ impl<'a> Walker<'a> {
                 Some(x) if x.is_finite() => Ok(x),
                 _ => Err(self.err("", "expected a finite number")),
             },
-            Value::String(s) if s.starts_with(NON_FINITE) => Err(self.err("", format!("expected a finite number, found {}", &s[NON_FINITE.len()..]))),
+            Value::String(s) if s.starts_with(NON_FINITE) => {
+                Err(self.err("", format!("expected a finite number, found {}", &s[NON_FINITE.len()..])))
+            }
             _ => Err(self.err("", format!("expected a number, found {}", kind_of(v)))),
         }
     }
@@ -104,7 +110,7 @@ impl<'a> Walker<'a> {
         let y = self.with(format_args!(".y"), |w| w.f64(w.req_here(m, "y")?))?;
         let z = match m.get("z") {
             Some(z) => Some(self.with(format_args!(".z"), |w| w.f64(z))?),
-            None if need_z => return Err(self.err(".z", "missing")),
+            None if need_z => return Err(self.err(".z", LEGACY_MISSING)),
             None => None,
         };
         Ok(Point { x, y, z })
@@ -116,7 +122,13 @@ impl<'a> Walker<'a> {
     }
 
     /// A per-step array: exactly 91 entries, or (lenient) 1..=91 padded by holding the last.
-    fn steps<T: Clone>(&mut self, m: &Map<String, Value>, key: &str, lenient: bool, mut each: impl FnMut(&mut Self, &Value) -> Result<T, SceneError>) -> Result<Vec<T>, SceneError> {
+    fn steps<T: Clone>(
+        &mut self,
+        m: &Map<String, Value>,
+        key: &str,
+        lenient: bool,
+        mut each: impl FnMut(&mut Self, &Value) -> Result<T, SceneError>,
+    ) -> Result<Vec<T>, SceneError> {
         self.with(format_args!(".{key}"), |w| {
             let a = w.arr(w.req_here(m, key)?)?;
             if a.len() != LOG_STEPS && !(lenient && !a.is_empty() && a.len() < LOG_STEPS) {
@@ -145,8 +157,10 @@ pub fn parse_scene(file: &str, bytes: &[u8], opts: LoadOptions) -> Result<SceneF
         Err(e) => {
             // Python's json module writes NaN/Infinity as bare tokens. They are not JSON, but a
             // path is more useful than "line 1 column 90210": mark them and reject them below.
-            let marked = mark_non_finite(bytes).ok_or_else(|| SceneError::Json { file: file.to_string(), msg: e.to_string() })?;
-            serde_json::from_slice(&marked).map_err(|_| SceneError::Json { file: file.to_string(), msg: e.to_string() })?
+            let marked = mark_non_finite(bytes)
+                .ok_or_else(|| SceneError::Json { file: file.to_string(), msg: e.to_string() })?;
+            serde_json::from_slice(&marked)
+                .map_err(|_| SceneError::Json { file: file.to_string(), msg: e.to_string() })?
         }
     };
     let lenient = opts.lenient;
@@ -155,12 +169,12 @@ pub fn parse_scene(file: &str, bytes: &[u8], opts: LoadOptions) -> Result<SceneF
     let name = match m.get("name") {
         Some(v) => w.with(format_args!("name"), |w| w.str(v))?,
         None if lenient => file.to_string(),
-        None => return Err(w.err("name", "missing")),
+        None => return Err(w.err("name", LEGACY_MISSING)),
     };
     let scenario_id = match m.get("scenario_id") {
         Some(v) => Some(w.with(format_args!("scenario_id"), |w| w.str(v))?),
         None if lenient => None,
-        None => return Err(w.err("scenario_id", "missing")),
+        None => return Err(w.err("scenario_id", LEGACY_MISSING)),
     };
     let objects_v = w.with(format_args!("objects"), |w| w.arr(w.req_here(m, "objects")?).cloned())?;
     let mut objects = Vec::with_capacity(objects_v.len());
@@ -182,18 +196,25 @@ pub fn parse_scene(file: &str, bytes: &[u8], opts: LoadOptions) -> Result<SceneF
             let sdc = match mm.get("sdc_track_index") {
                 Some(v) => Some(w.with(format_args!(".sdc_track_index"), |w| w.i64(v))?),
                 None if lenient => None,
-                None => return Err(w.err(".sdc_track_index", "missing")),
+                None => return Err(w.err(".sdc_track_index", LEGACY_MISSING)),
             };
-            let extra = mm.iter().filter(|(k, _)| k.as_str() != "sdc_track_index").map(|(k, v)| (k.clone(), v.clone())).collect();
+            let extra = mm
+                .iter()
+                .filter(|(k, _)| k.as_str() != "sdc_track_index")
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect();
             Ok((sdc, extra))
         })?,
         None if lenient => (None, Map::new()),
         None => return Err(w.err("metadata", "missing (use --lenient for legacy files without metadata)")),
     };
-    if let Some(sdc) = sdc_track_index {
-        if sdc < 0 || sdc as usize >= objects.len() {
-            return Err(w.err("metadata.sdc_track_index", format!("{sdc} is out of range: the scene has {} objects", objects.len())));
-        }
+    if let Some(sdc) = sdc_track_index
+        && (sdc < 0 || sdc as usize >= objects.len())
+    {
+        return Err(w.err(
+            "metadata.sdc_track_index",
+            format!("{sdc} is out of range: the scene has {} objects", objects.len()),
+        ));
     }
     Ok(SceneFile { name, scenario_id, objects, roads, tl_states, sdc_track_index, metadata_extra })
 }
@@ -209,7 +230,15 @@ fn object(w: &mut Walker<'_>, v: &Value, lenient: bool) -> Result<ObjectRecord, 
     let valid = w.steps(m, "valid", lenient, |w, v| w.bool(v))?;
     let n = position.len();
     if heading.len() != n || velocity.len() != n || valid.len() != n {
-        return Err(w.err("", format!("position, heading, velocity and valid differ in length ({n}, {}, {}, {})", heading.len(), velocity.len(), valid.len())));
+        return Err(w.err(
+            "",
+            format!(
+                "position, heading, velocity and valid differ in length ({n}, {}, {}, {})",
+                heading.len(),
+                velocity.len(),
+                valid.len()
+            ),
+        ));
     }
     let dim = |key: &str, w: &mut Walker<'_>| -> Result<f64, SceneError> {
         w.with(format_args!(".{key}"), |w| {
@@ -222,7 +251,7 @@ fn object(w: &mut Walker<'_>, v: &Value, lenient: bool) -> Result<ObjectRecord, 
     let height = match m.get("height") {
         Some(_) => Some(dim("height", w)?),
         None if lenient => None,
-        None => return Err(w.err(".height", "missing")),
+        None => return Err(w.err(".height", LEGACY_MISSING)),
     };
     let goal = w.with(format_args!(".goalPosition"), |w| {
         let g = w.req_here(m, "goalPosition")?;
@@ -230,12 +259,15 @@ fn object(w: &mut Walker<'_>, v: &Value, lenient: bool) -> Result<ObjectRecord, 
     })?;
     let kind = w.with(format_args!(".type"), |w| w.str(w.req_here(m, "type")?))?;
     if !matches!(kind.as_str(), "vehicle" | "pedestrian" | "cyclist" | "unset" | "other") {
-        return Err(w.err(".type", format!("unknown object type {kind:?} (expected vehicle, pedestrian, cyclist, unset or other)")));
+        return Err(w.err(
+            ".type",
+            format!("unknown object type {kind:?} (expected vehicle, pedestrian, cyclist, unset or other)"),
+        ));
     }
     let id = match m.get("id") {
         Some(v) => Some(w.with(format_args!(".id"), |w| w.i64(v))?),
         None if lenient => None,
-        None => return Err(w.err(".id", "missing")),
+        None => return Err(w.err(".id", LEGACY_MISSING)),
     };
     let mark_as_expert = match m.get("mark_as_expert") {
         Some(v) => Some(w.with(format_args!(".mark_as_expert"), |w| w.bool(v))?),
@@ -265,7 +297,7 @@ fn road(w: &mut Walker<'_>, v: &Value, lenient: bool) -> Result<RoadRecord, Scen
         match m.get(key) {
             Some(v) => Ok(Some(w.with(format_args!(".{key}"), |w| w.i64(v))?)),
             None if lenient => Ok(None),
-            None => Err(w.err(&format!(".{key}"), "missing")),
+            None => Err(w.err(&format!(".{key}"), LEGACY_MISSING)),
         }
     };
     let map_element_id = opt_i64("map_element_id", w)?;
@@ -314,3 +346,6 @@ fn mark_non_finite(bytes: &[u8]) -> Option<Vec<u8>> {
     }
     found.then_some(out)
 }
+
+/// The message for a key that only the legacy format may omit.
+const LEGACY_MISSING: &str = "missing (legacy-format files without it load with --lenient)";

@@ -207,10 +207,18 @@ impl Scene {
         let sdc_idx = match (src.sdc_track_index, sdc_idx) {
             (Some(_), Some(i)) => i,
             (Some(i), None) => {
-                return Err(SceneError::field(file, "metadata.sdc_track_index", format!("object {i} is of type {:?}, which the simulator skips", src.objects[i as usize].kind)));
+                return Err(SceneError::field(
+                    file,
+                    "metadata.sdc_track_index",
+                    format!("object {i} is of type {:?}, which the simulator skips", src.objects[i as usize].kind),
+                ));
             }
             // Lenient files without metadata: the first vehicle is the ego.
-            (None, _) => logs.kind.iter().position(|&k| k == ObjectType::Vehicle).ok_or_else(|| SceneError::field(file, "objects", "no vehicle to serve as the ego"))?,
+            (None, _) => logs
+                .kind
+                .iter()
+                .position(|&k| k == ObjectType::Vehicle)
+                .ok_or_else(|| SceneError::field(file, "objects", "no vehicle to serve as the ego"))?,
         };
         if logs.kind[sdc_idx] != ObjectType::Vehicle {
             return Err(SceneError::field(file, "metadata.sdc_track_index", "the ego must be a vehicle"));
@@ -230,7 +238,11 @@ impl Scene {
                 skipped.driveways += 1;
                 continue;
             }
-            polylines.push(Polyline { kind, id: r.id.unwrap_or(i as i64), points: r.geometry.iter().map(|p| [cx(p.x), cy(p.y)]).collect() });
+            polylines.push(Polyline {
+                kind,
+                id: r.id.unwrap_or(i as i64),
+                points: r.geometry.iter().map(|p| [cx(p.x), cy(p.y)]).collect(),
+            });
         }
         if polylines.is_empty() {
             return Err(SceneError::field(file, "roads", "no usable roads (all are driveways)"));

@@ -16,6 +16,10 @@ pub fn touches_edge(map: &RoadMap, obb: &Obb) -> bool {
         for cx in x0..=x1 {
             for &e in g.cell(cx, cy) {
                 let (a, b) = map.edges[e as usize];
+                // Bounding-circle reject before the exact parry2d test.
+                if crate::math::point_segment_distance([obb.cx, obb.cy], a, b) > r {
+                    continue;
+                }
                 if obb.intersects_segment(a, b) {
                     return true;
                 }

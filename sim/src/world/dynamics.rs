@@ -33,8 +33,10 @@ pub fn decode_action(a: u16) -> (f32, f32) {
 
 /// The action index nearest to (accel, steer).
 pub fn encode_action(accel: f32, steer: f32) -> u16 {
-    let ai = (((accel + MAX_ACCEL_MPS2) / (2.0 * MAX_ACCEL_MPS2) * (NUM_ACCEL - 1) as f32).round() as i64).clamp(0, NUM_ACCEL as i64 - 1) as usize;
-    let si = (((steer + MAX_STEER_RAD) / (2.0 * MAX_STEER_RAD) * (NUM_STEER - 1) as f32).round() as i64).clamp(0, NUM_STEER as i64 - 1) as usize;
+    let ai = (((accel + MAX_ACCEL_MPS2) / (2.0 * MAX_ACCEL_MPS2) * (NUM_ACCEL - 1) as f32).round() as i64)
+        .clamp(0, NUM_ACCEL as i64 - 1) as usize;
+    let si = (((steer + MAX_STEER_RAD) / (2.0 * MAX_STEER_RAD) * (NUM_STEER - 1) as f32).round() as i64)
+        .clamp(0, NUM_STEER as i64 - 1) as usize;
     (ai * NUM_STEER + si) as u16
 }
 
@@ -52,7 +54,11 @@ pub struct KinState {
 /// ψ += v̄·cos β·tan δ / L · dt; v += a·dt, clamped to ≥ 0.
 #[inline]
 pub fn bicycle_step(s: &mut KinState, accel: f32, steer: f32, length: f32) {
-    let v_mid = s.speed + 0.5 * accel * DT_S;
+    // When braking would stop the car within the step, integrate only up to the stop: the
+    // mean speed over the step is then v·t_stop / (2·dt), never negative (a fix over the plain
+    // formula, which would roll the car backwards).
+    let v_end = s.speed + accel * DT_S;
+    let v_mid = if v_end >= 0.0 { s.speed + 0.5 * accel * DT_S } else { 0.5 * s.speed * (s.speed / -accel) / DT_S };
     let tan_d = steer.tan();
     let beta = (0.5 * tan_d).atan();
     let (sb, cb) = (s.heading + beta).sin_cos();
@@ -91,9 +97,14 @@ mod tests {
     }
 
     #[test]
-    fn speed_never_negative() {
+    fn speed_never_negative_and_braking_stops_forward() {
         let mut s = KinState { speed: 0.2, ..Default::default() };
-        bicycle_step(&mut s, -4.0, 0.3, 4.5);
+        bicycle_step(&mut s, -4.0, 0.0, 4.5);
         assert_eq!(s.speed, 0.0);
+        // Stops after 0.05 s having covered ½·0.2·0.05 = 0.005 m.
+        assert!((s.x - 0.005).abs() < 1e-6, "{}", s.x);
+        let x = s.x;
+        bicycle_step(&mut s, -4.0, 0.3, 4.5);
+        assert_eq!(s.x, x, "a stopped car braking stays put");
     }
 }

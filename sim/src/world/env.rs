@@ -18,6 +18,9 @@ use std::sync::Arc;
 pub const EPISODE_STEPS: usize = EPISODE_END_STEP - EPISODE_START_STEP;
 /// Objects every world reserves room for at construction.
 pub const MIN_CAPACITY: usize = 128;
+/// Up to this many objects, collision uses a brute-force bounding-circle broadphase (faster
+/// than building a grid); above it, the spatial hash grid.
+pub const BRUTE_FORCE_MAX_OBJECTS: usize = 48;
 /// Marks an object that is not a controlled agent.
 pub const NOT_AGENT: u32 = u32::MAX;
 
@@ -126,7 +129,16 @@ impl World {
 
     /// Reserve room for scenes of up to `num_objects` objects, so later resets never allocate.
     pub fn reserve(&mut self, num_objects: usize) {
-        for v in [&mut self.x, &mut self.y, &mut self.heading, &mut self.vx, &mut self.vy, &mut self.speed, &mut self.clock_dv, &mut self.clock_shift_steps] {
+        for v in [
+            &mut self.x,
+            &mut self.y,
+            &mut self.heading,
+            &mut self.vx,
+            &mut self.vy,
+            &mut self.speed,
+            &mut self.clock_dv,
+            &mut self.clock_shift_steps,
+        ] {
             v.reserve(num_objects.saturating_sub(v.len()));
         }
         for v in [&mut self.present, &mut self.ego_ignore, &mut self.expert, &mut self.done] {
@@ -146,7 +158,16 @@ impl World {
         let scene = Arc::clone(&self.scene);
         let o = &scene.objects;
         let n = o.num_objects;
-        for v in [&mut self.x, &mut self.y, &mut self.heading, &mut self.vx, &mut self.vy, &mut self.speed, &mut self.clock_dv, &mut self.clock_shift_steps] {
+        for v in [
+            &mut self.x,
+            &mut self.y,
+            &mut self.heading,
+            &mut self.vx,
+            &mut self.vy,
+            &mut self.speed,
+            &mut self.clock_dv,
+            &mut self.clock_shift_steps,
+        ] {
             v.clear();
             v.resize(n, 0.0);
         }
@@ -269,7 +290,14 @@ impl World {
     }
 
     /// Advance one step. `actions[a]` drives agent a; done agents ignore theirs.
+    #[inline]
     pub fn step(&mut self, actions: &[u16]) {
+        self.advance(actions);
+        self.detect_events();
+    }
+
+    /// Phase 1 of a step: move controlled agents (bicycle) and replay logged objects.
+    pub fn advance(&mut self, actions: &[u16]) {
         let scene = Arc::clone(&self.scene);
         let o = &scene.objects;
         let k = self.step_idx + 1;
@@ -308,8 +336,19 @@ impl World {
             }
         }
         self.step_idx = k;
-        // 3. Events.
-        self.grid.rebuild(&self.x, &self.y, &self.present);
+    }
+
+    /// Phase 2 of a step: collisions (grid broadphase + parry2d), off-road, goal, reward, and
+    /// removal of agents whose episode ended.
+    pub fn detect_events(&mut self) {
+        let scene = Arc::clone(&self.scene);
+        let o = &scene.objects;
+        // Broadphase: a brute-force bounding-circle pass for small scenes, the spatial hash
+        // grid once there are many objects.
+        let use_grid = o.num_objects > BRUTE_FORCE_MAX_OBJECTS;
+        if use_grid {
+            self.grid.rebuild(&self.x, &self.y, &self.present);
+        }
         let rw = self.cfg.reward;
         for a in 0..self.agents.len() {
             if self.done[a] {
@@ -323,7 +362,7 @@ impl World {
             let (present, ignore) = (&self.present, &self.ego_ignore);
             let (xs, ys, hs) = (&self.x, &self.y, &self.heading);
             let scale = self.cfg.collision_box_scale;
-            self.grid.for_each_near(me.cx, me.cy, reach, |i| {
+            let mut test = |i: usize| {
                 if hit.is_some() || i == j || !present[i] || (is_ego && ignore[i]) {
                     return;
                 }
@@ -331,7 +370,14 @@ impl World {
                 if me.intersects(&other) {
                     hit = Some(i as u32);
                 }
-            });
+            };
+            if use_grid {
+                self.grid.for_each_near(me.cx, me.cy, reach, test);
+            } else {
+                for i in 0..o.num_objects {
+                    test(i);
+                }
+            }
             let off_road = touches_edge(&scene.map, &self.obb(j, false));
             let (gx, gy) = (o.goal_x[j] - self.x[j], o.goal_y[j] - self.y[j]);
             let goal = hit.is_none() && gx * gx + gy * gy < self.cfg.goal_radius_m * self.cfg.goal_radius_m;

@@ -42,7 +42,13 @@ pub fn replay(logs: &ObjectLogs, obj: usize, k: usize, dv: f32, dt_steps: f32) -
     }
     let scale = 1.0 + dv;
     if frac == 0.0 || i0 + 1 >= LOG_STEPS {
-        return Some(ReplayState { x: logs.x[a], y: logs.y[a], heading: logs.heading[a], vx: logs.vx[a] * scale, vy: logs.vy[a] * scale });
+        return Some(ReplayState {
+            x: logs.x[a],
+            y: logs.y[a],
+            heading: logs.heading[a],
+            vx: logs.vx[a] * scale,
+            vy: logs.vy[a] * scale,
+        });
     }
     let b = a + 1;
     if !logs.valid[b] {

@@ -1,0 +1,138 @@
+//! `sim bench`: controlled-agent steps per second of [`VecEnv`], with a per-phase split.
+//!
+//! The headline runs E envs on the chosen number of threads with random actions (the policy is
+//! not part of the simulator's cost) and auto-reset, and reports the median over repeats. The
+//! split runs the same kind of workload on one thread, timing each phase on its own: advance
+//! (bicycle + log replay), events (collision, off-road, goal, reward) and observation.
+
+use crate::config::SimConfig;
+use crate::perturb::EpisodeInit;
+use crate::rng::Rng;
+use crate::vec_env::{EpisodeStart, VecEnv, VecEnvError};
+use crate::world::{ObsScratch, World, write_obs};
+use std::time::Instant;
+
+/// Bench settings.
+#[derive(Clone, Debug)]
+pub struct BenchConfig {
+    pub sim: SimConfig,
+    pub num_envs: usize,
+    pub agents_per_env: usize,
+    pub threads: usize,
+    pub steps_per_repeat: usize,
+    pub repeats: usize,
+}
+
+/// Bench result: one agent-steps/s figure per repeat, and the single-thread phase split.
+#[derive(Clone, Debug)]
+pub struct BenchReport {
+    pub agent_steps_per_s: Vec<f64>,
+    pub env_steps_per_s: Vec<f64>,
+    pub mean_agents_per_env: f64,
+    /// Seconds per agent-step of (advance, events, observation), single thread.
+    pub phase_s: [f64; 3],
+}
+
+pub fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    if s.is_empty() {
+        return f64::NAN;
+    }
+    let n = s.len();
+    if n % 2 == 1 { s[n / 2] } else { 0.5 * (s[n / 2 - 1] + s[n / 2]) }
+}
+
+/// Run the bench over episode starts `inits` (cycled).
+pub fn run(
+    cfg: &BenchConfig,
+    inits: &[EpisodeInit],
+    mut progress: impl FnMut(usize, f64) + Send,
+) -> Result<BenchReport, VecEnvError> {
+    let mut next = 0usize;
+    let mut hook = |_e: usize| {
+        next += 1;
+        EpisodeStart { init: inits[next % inits.len()].clone(), seed: next as u64 }
+    };
+    let mut venv = VecEnv::new(cfg.sim, cfg.num_envs, cfg.agents_per_env, cfg.threads, &mut hook)?;
+    let max_obj = inits.iter().map(|i| i.scene.objects.num_objects).max().unwrap_or(0);
+    let max_seg = inits.iter().map(|i| i.scene.map.segments.len()).max().unwrap_or(0);
+    venv.reserve(max_obj, max_seg);
+    let mut rng = Rng::new(0xBE9C);
+    let mut actions = vec![0u16; cfg.num_envs * cfg.agents_per_env];
+    let mut agent_sps = Vec::new();
+    let mut env_sps = Vec::new();
+    let mut agents_total = 0u64;
+    let mut env_steps_total = 0u64;
+    venv.in_pool(|venv| {
+        for rep in 0..=cfg.repeats {
+            let t0 = Instant::now();
+            let mut agent_steps = 0u64;
+            for _ in 0..cfg.steps_per_repeat {
+                for e in 0..venv.num_envs() {
+                    agent_steps += venv.active_agents(e) as u64;
+                }
+                for a in actions.iter_mut() {
+                    *a = rng.below(crate::world::dynamics::NUM_ACTIONS as u64) as u16;
+                }
+                venv.step(&actions, &mut hook);
+            }
+            let dt = t0.elapsed().as_secs_f64();
+            // Repeat 0 is warm-up.
+            if rep > 0 {
+                agent_sps.push(agent_steps as f64 / dt);
+                env_sps.push((cfg.steps_per_repeat * venv.num_envs()) as f64 / dt);
+                agents_total += agent_steps;
+                env_steps_total += (cfg.steps_per_repeat * venv.num_envs()) as u64;
+                progress(rep, agent_steps as f64 / dt);
+            }
+        }
+    });
+    let phase_s = phase_split(cfg, inits);
+    Ok(BenchReport {
+        agent_steps_per_s: agent_sps,
+        env_steps_per_s: env_sps,
+        mean_agents_per_env: agents_total as f64 / env_steps_total.max(1) as f64,
+        phase_s,
+    })
+}
+
+/// Single-thread seconds per agent-step of each phase.
+fn phase_split(cfg: &BenchConfig, inits: &[EpisodeInit]) -> [f64; 3] {
+    let num_worlds = cfg.num_envs.min(64);
+    let mut worlds: Vec<World> = (0..num_worlds).map(|i| World::new(cfg.sim, &inits[i % inits.len()])).collect();
+    let mut scratch: Vec<ObsScratch> = (0..num_worlds).map(|_| ObsScratch::default()).collect();
+    let mut obs = vec![0.0f32; cfg.sim.obs.dim()];
+    let mut rng = Rng::new(7);
+    let mut actions = vec![0u16; cfg.agents_per_env.max(1)];
+    let (mut t_adv, mut t_evt, mut t_obs) = (0.0f64, 0.0f64, 0.0f64);
+    let mut agent_steps = 0u64;
+    let steps = (cfg.steps_per_repeat / 2).max(20);
+    for step in 0..steps {
+        for (i, w) in worlds.iter_mut().enumerate() {
+            if w.is_over() {
+                w.reset(&inits[(i + step) % inits.len()]);
+                scratch[i].invalidate();
+            }
+            let active = w.done.iter().filter(|d| !**d).count();
+            agent_steps += active as u64;
+            for a in actions.iter_mut() {
+                *a = rng.below(91) as u16;
+            }
+            let t = Instant::now();
+            w.advance(&actions);
+            let t1 = Instant::now();
+            w.detect_events();
+            let t2 = Instant::now();
+            for a in 0..w.num_agents().min(cfg.agents_per_env) {
+                write_obs(w, a, &cfg.sim.obs, &mut obs, &mut scratch[i]);
+            }
+            let t3 = Instant::now();
+            t_adv += (t1 - t).as_secs_f64();
+            t_evt += (t2 - t1).as_secs_f64();
+            t_obs += (t3 - t2).as_secs_f64();
+        }
+    }
+    let n = agent_steps.max(1) as f64;
+    [t_adv / n, t_evt / n, t_obs / n]
+}

@@ -1,0 +1,290 @@
+//! Per-episode safety metrics for the ego, NAVSIM v2 PDM-scorer style (ARCHITECTURE §6).
+//!
+//! [`MetricsTracker::new`] at the episode start, [`MetricsTracker::observe`] after every step
+//! (allocation-free), [`MetricsTracker::finish`] at the end gives [`EpisodeMetrics`]:
+//!
+//! - **NC** (no at-fault collision), minimum over time: 0 for an at-fault collision with an
+//!   agent, 0.5 for one with a static object, 1 otherwise. A collision is classified
+//!   ([`classify_collision`]) in NAVSIM's order: stopped-ego (ego speed < 0.05 m/s),
+//!   stopped-track (other speed < 0.05 m/s), active-rear (the other's centre is more than 150°
+//!   off the ego heading, seen from the ego's rear axle — nuPlan's `is_agent_behind`),
+//!   active-front (the other's box touches the front edge of the ego box), else active-lateral.
+//!   At fault ([`at_fault`]): active-front, stopped-track, or active-lateral while the ego is
+//!   off-road at that step (our stand-in for NAVSIM's "multiple lanes or non-drivable area").
+//! - **Static objects** *(ours)*: the scenes hold only vehicles, pedestrians and cyclists (the
+//!   format's `other`/`unset` objects are skipped at compile time), so NAVSIM's static classes
+//!   (cones, barriers) do not exist. A *vehicle* whose valid log never strays more than
+//!   [`STATIC_MAX_DISPLACEMENT_M`] from its first valid position (a parked car) stands in for
+//!   one; pedestrians and cyclists are always agents ([`is_static_object`]).
+//! - **DAC**: 0 if the ego ever touches a road edge (`StepEvents::off_road`), else 1.
+//! - **TTC** (binary): at every observed state (the initial one included), unless the ego's
+//!   speed is below 5e-3 m/s, the ego box is moved along its heading at its speed by 0, 0.3, 0.6
+//!   and 0.9 s and tested against every present object moved at its constant velocity by the
+//!   same time, counting only objects whose moved centre is ahead of the moved ego (x > 0 in
+//!   the ego frame at that time; *ours*: NAVSIM compares the moved track with the current ego
+//!   pose, which flags a faster follower that would pass the ego's current position). Any hit
+//!   → 0. As in NAVSIM only objects overlapping at t₀ (`World::ego_ignore`) are excluded, so
+//!   the collided object counts too.
+//! - **EP**: the ego's final position projected onto the logged ego route (its valid log
+//!   positions, steps 10–90), as arc length over the route length, clipped to [0, 1]; 1 when the
+//!   route is shorter than 1 m, and *(ours)* 1 when the goal (the route's end) was reached,
+//!   since the episode stops 2 m before the end.
+//! - goal, collided (any fault), off-road (ever), km driven (sum of per-step ego displacement).
+//!
+//! Boxes in collision tests are the collision boxes (`collision_box_scale`), as in the world.
+//! Observing stops after the step where the ego's episode ends (collision or goal).
+
+use crate::math::Obb;
+use crate::scene::{EPISODE_END_STEP, EPISODE_START_STEP, ObjectLogs, ObjectType, Scene};
+use crate::world::World;
+use serde::{Deserialize, Serialize};
+
+#[cfg(test)]
+mod tests;
+
+/// Speed below which the ego or a track counts as stopped in collision classification, m/s.
+pub const STOPPED_SPEED_MPS: f32 = 0.05;
+/// Ego speed below which the TTC check is skipped, m/s.
+pub const TTC_MIN_EGO_SPEED_MPS: f32 = 5e-3;
+/// Projection times of the TTC check, s.
+pub const TTC_PROJECTIONS_S: [f32; 4] = [0.0, 0.3, 0.6, 0.9];
+/// A vehicle whose valid log stays within this distance of its first position is static.
+pub const STATIC_MAX_DISPLACEMENT_M: f32 = 0.5;
+/// Rear axle behind the box centre, as a fraction of the length (nuPlan's Pacifica,
+/// 1.461 m of 5.176 m).
+pub const REAR_AXLE_BEHIND_CENTRE_FRAC: f32 = 0.282;
+/// nuPlan's `is_agent_behind` tolerance: more than 150° off the heading is behind.
+pub const BEHIND_ANGLE_DEG: f32 = 150.0;
+/// A logged route shorter than this gives EP = 1, m.
+pub const MIN_ROUTE_LEN_M: f32 = 1.0;
+
+/// NAVSIM's collision types.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CollisionKind {
+    StoppedEgo,
+    StoppedTrack,
+    ActiveRear,
+    ActiveFront,
+    ActiveLateral,
+}
+
+/// One episode's metrics for the ego.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMetrics {
+    /// No at-fault collision: 1, 0.5 (at fault, static object) or 0 (at fault, agent).
+    pub nc: f32,
+    /// Drivable-area compliance: 0 if the ego ever touched a road edge, else 1.
+    pub dac: f32,
+    /// Binary time-to-collision score.
+    pub ttc: f32,
+    /// Ego progress along the logged route, in [0, 1].
+    pub ep: f32,
+    pub goal: bool,
+    /// Any collision, at fault or not.
+    pub collided: bool,
+    pub off_road: bool,
+    /// Distance driven, km.
+    pub km: f32,
+    /// Steps observed.
+    pub steps: u32,
+    /// Type of the ego's (first) collision.
+    pub collision_kind: Option<CollisionKind>,
+}
+
+/// Classify a collision between the ego box and another box (NAVSIM `get_collision_type`).
+pub fn classify_collision(ego: &Obb, ego_speed: f32, other: &Obb, other_speed: f32) -> CollisionKind {
+    if ego_speed < STOPPED_SPEED_MPS {
+        return CollisionKind::StoppedEgo;
+    }
+    if other_speed < STOPPED_SPEED_MPS {
+        return CollisionKind::StoppedTrack;
+    }
+    let (s, c) = ego.heading.sin_cos();
+    let back = REAR_AXLE_BEHIND_CENTRE_FRAC * 2.0 * ego.half_len;
+    let (rx, ry) = (other.cx - (ego.cx - c * back), other.cy - (ego.cy - s * back));
+    let norm = (rx * rx + ry * ry).sqrt();
+    if norm > 0.0 && (rx * c + ry * s) / norm < BEHIND_ANGLE_DEG.to_radians().cos() {
+        return CollisionKind::ActiveRear;
+    }
+    let k = ego.corners();
+    if other.intersects_segment(k[0], k[3]) {
+        return CollisionKind::ActiveFront;
+    }
+    CollisionKind::ActiveLateral
+}
+
+/// Is the ego at fault for a collision of `kind` (off-road at that step counts for lateral)?
+pub fn at_fault(kind: CollisionKind, ego_off_road: bool) -> bool {
+    match kind {
+        CollisionKind::ActiveFront | CollisionKind::StoppedTrack => true,
+        CollisionKind::ActiveLateral => ego_off_road,
+        CollisionKind::StoppedEgo | CollisionKind::ActiveRear => false,
+    }
+}
+
+/// A static object *(ours)*: a vehicle whose valid log never strays more than
+/// [`STATIC_MAX_DISPLACEMENT_M`] from its first valid position.
+pub fn is_static_object(scene: &Scene, obj: usize) -> bool {
+    let o = &scene.objects;
+    if obj >= o.num_objects || o.kind[obj] != ObjectType::Vehicle {
+        return false;
+    }
+    let Some((first, last)) = o.valid_span(obj) else { return false };
+    let i0 = ObjectLogs::at(obj, first);
+    let lim2 = STATIC_MAX_DISPLACEMENT_M * STATIC_MAX_DISPLACEMENT_M;
+    (first..=last).map(|k| ObjectLogs::at(obj, k)).filter(|&i| o.valid[i]).all(|i| {
+        let (dx, dy) = (o.x[i] - o.x[i0], o.y[i] - o.y[i0]);
+        dx * dx + dy * dy <= lim2
+    })
+}
+
+/// Does the ego's projected box hit an object ahead within 0.9 s (NAVSIM TTC)?
+fn ttc_hit(w: &World, ego: usize) -> bool {
+    let speed = w.speed[ego];
+    if speed.is_nan() || speed < TTC_MIN_EGO_SPEED_MPS {
+        return false;
+    }
+    let me = w.obb(ego, true);
+    let (s, c) = me.heading.sin_cos();
+    let horizon = TTC_PROJECTIONS_S[TTC_PROJECTIONS_S.len() - 1];
+    for j in 0..w.scene.objects.num_objects {
+        if j == ego || !w.present[j] || w.ego_ignore[j] {
+            continue;
+        }
+        let other = w.obb(j, true);
+        let (vx, vy) = (w.vx[j], w.vy[j]);
+        // Prefilter: the centres cannot come closer than their gap minus the travel.
+        let (dx, dy) = (other.cx - me.cx, other.cy - me.cy);
+        let reach = me.radius() + other.radius() + horizon * (speed + (vx * vx + vy * vy).sqrt());
+        if dx * dx + dy * dy > reach * reach {
+            continue;
+        }
+        for &t in &TTC_PROJECTIONS_S {
+            let o_t = Obb { cx: other.cx + vx * t, cy: other.cy + vy * t, ..other };
+            let e_t = Obb { cx: me.cx + c * speed * t, cy: me.cy + s * speed * t, ..me };
+            if (o_t.cx - e_t.cx) * c + (o_t.cy - e_t.cy) * s <= 0.0 {
+                continue;
+            }
+            if e_t.intersects(&o_t) {
+                return true;
+            }
+        }
+    }
+    false
+}
+
+/// Arc length of the projection of `p` onto the ego's logged route (valid log points of steps
+/// 10–90, in order) and the route's length. The nearest point wins; ties keep the earlier one.
+pub fn route_progress(scene: &Scene, p: [f32; 2]) -> (f32, f32) {
+    let o = &scene.objects;
+    let ego = scene.sdc_idx;
+    let mut prev: Option<[f32; 2]> = None;
+    let (mut total, mut best_d2, mut best_s) = (0.0f32, f32::INFINITY, 0.0f32);
+    for k in EPISODE_START_STEP..=EPISODE_END_STEP {
+        let i = ObjectLogs::at(ego, k);
+        if !o.valid[i] {
+            continue;
+        }
+        let b = [o.x[i], o.y[i]];
+        let Some(a) = prev.replace(b) else {
+            best_d2 = (p[0] - b[0]).powi(2) + (p[1] - b[1]).powi(2);
+            continue;
+        };
+        let (ex, ey) = (b[0] - a[0], b[1] - a[1]);
+        let len2 = ex * ex + ey * ey;
+        let len = len2.sqrt();
+        let t = if len2 > 0.0 { (((p[0] - a[0]) * ex + (p[1] - a[1]) * ey) / len2).clamp(0.0, 1.0) } else { 0.0 };
+        let d2 = (a[0] + t * ex - p[0]).powi(2) + (a[1] + t * ey - p[1]).powi(2);
+        if d2 < best_d2 {
+            best_d2 = d2;
+            best_s = total + t * len;
+        }
+        total += len;
+    }
+    (best_s, total)
+}
+
+/// Accumulates one episode's metrics; feed it the world after every step.
+#[derive(Clone, Debug)]
+pub struct MetricsTracker {
+    ego: usize,
+    nc: f32,
+    ttc: f32,
+    goal: bool,
+    collided: bool,
+    off_road: bool,
+    kind: Option<CollisionKind>,
+    dist_m: f64,
+    last: [f32; 2],
+    steps: u32,
+    ended: bool,
+}
+
+impl MetricsTracker {
+    /// Start tracking at the episode start (checks TTC on the initial state).
+    pub fn new(w: &World) -> MetricsTracker {
+        let ego = w.ego_obj();
+        let ttc = if ttc_hit(w, ego) { 0.0 } else { 1.0 };
+        MetricsTracker {
+            ego,
+            nc: 1.0,
+            ttc,
+            goal: false,
+            collided: false,
+            off_road: false,
+            kind: None,
+            dist_m: 0.0,
+            last: [w.x[ego], w.y[ego]],
+            steps: 0,
+            ended: false,
+        }
+    }
+
+    /// Record the step just taken. Ignored once the ego's episode has ended.
+    pub fn observe(&mut self, w: &World) {
+        if self.ended {
+            return;
+        }
+        let ego = self.ego;
+        self.steps += 1;
+        let p = [w.x[ego], w.y[ego]];
+        self.dist_m += (((p[0] - self.last[0]) as f64).powi(2) + ((p[1] - self.last[1]) as f64).powi(2)).sqrt();
+        self.last = p;
+        let ev = w.events.first().copied().unwrap_or_default();
+        self.off_road |= ev.off_road;
+        self.goal |= ev.goal;
+        if let Some(j) = ev.collided_with.map(|j| j as usize).filter(|&j| j < w.scene.objects.num_objects) {
+            let kind = classify_collision(&w.obb(ego, true), w.speed[ego], &w.obb(j, true), w.speed[j]);
+            if !self.collided {
+                self.kind = Some(kind);
+            }
+            self.collided = true;
+            if at_fault(kind, ev.off_road) {
+                self.nc = self.nc.min(if is_static_object(&w.scene, j) { 0.5 } else { 0.0 });
+            }
+        }
+        if self.ttc > 0.0 && ttc_hit(w, ego) {
+            self.ttc = 0.0;
+        }
+        self.ended = w.done.first().copied().unwrap_or(true);
+    }
+
+    /// The episode's metrics (EP from the ego's final position).
+    pub fn finish(self, w: &World) -> EpisodeMetrics {
+        let (s, total) = route_progress(&w.scene, [w.x[self.ego], w.y[self.ego]]);
+        let ep = if total < MIN_ROUTE_LEN_M || self.goal { 1.0 } else { (s / total).clamp(0.0, 1.0) };
+        EpisodeMetrics {
+            nc: self.nc,
+            dac: if self.off_road { 0.0 } else { 1.0 },
+            ttc: self.ttc,
+            ep,
+            goal: self.goal,
+            collided: self.collided,
+            off_road: self.off_road,
+            km: (self.dist_m / 1000.0) as f32,
+            steps: self.steps,
+            collision_kind: self.kind,
+        }
+    }
+}

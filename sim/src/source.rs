@@ -1,0 +1,250 @@
+//! Scene sources: `dir:PATH` (GPUDrive JSON files) and `gen:FAMILY[,FAMILY…]@A..B`
+//! (generated scenes; `*` means every family), loaded lazily with a bounded cache.
+//!
+//! Scene ids are `file:<stem>` and `gen/<family>/<seed>`. A generated source enumerates
+//! (family, seed) pairs family-fastest: index i is family `i % F` at seed `A + i / F`.
+
+use crate::generate::{Family, GenConfig, generate};
+use crate::scene::{LoadOptions, Scene, SceneError};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+/// A parsed source description.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum SourceSpec {
+    Dir(PathBuf),
+    Gen { families: Vec<Family>, seeds: std::ops::Range<u64> },
+}
+
+/// A bad source string, or a scene that cannot be had.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    #[error(
+        "scene source {0:?}: expected dir:PATH or gen:FAMILY[,FAMILY…]@A..B (families: car_following, cut_in, merge, intersection, pedestrian_crossing, or *)"
+    )]
+    Syntax(String),
+    #[error("scene source {src:?}: unknown family {family:?}")]
+    Family { src: String, family: String },
+    #[error("scene source {0:?}: the seed range is empty")]
+    Empty(String),
+    #[error("scene source {path}: {source}")]
+    Dir { path: String, source: std::io::Error },
+    #[error("scene source {0}: no .json files")]
+    NoFiles(String),
+    #[error("scene index {idx} is out of range (the source has {len})")]
+    Index { idx: usize, len: usize },
+    #[error("unknown scene id {0:?}")]
+    UnknownId(String),
+    #[error(transparent)]
+    Scene(#[from] SceneError),
+}
+
+impl std::str::FromStr for SourceSpec {
+    type Err = SourceError;
+    fn from_str(s: &str) -> Result<SourceSpec, SourceError> {
+        if let Some(p) = s.strip_prefix("dir:") {
+            if p.is_empty() {
+                return Err(SourceError::Syntax(s.into()));
+            }
+            return Ok(SourceSpec::Dir(PathBuf::from(p)));
+        }
+        let rest = s.strip_prefix("gen:").ok_or_else(|| SourceError::Syntax(s.into()))?;
+        let (fams, range) = rest.split_once('@').ok_or_else(|| SourceError::Syntax(s.into()))?;
+        let (a, b) = range.split_once("..").ok_or_else(|| SourceError::Syntax(s.into()))?;
+        let a: u64 = a.trim().parse().map_err(|_| SourceError::Syntax(s.into()))?;
+        let b: u64 = b.trim().parse().map_err(|_| SourceError::Syntax(s.into()))?;
+        if b <= a {
+            return Err(SourceError::Empty(s.into()));
+        }
+        let mut families = Vec::new();
+        for f in fams.split(',').map(str::trim) {
+            if f == "*" {
+                families.extend(Family::ALL);
+            } else {
+                families.push(Family::parse(f).ok_or_else(|| SourceError::Family { src: s.into(), family: f.into() })?);
+            }
+        }
+        if families.is_empty() {
+            return Err(SourceError::Syntax(s.into()));
+        }
+        families.dedup();
+        Ok(SourceSpec::Gen { families, seeds: a..b })
+    }
+}
+
+/// A scene source with a lazy, bounded cache of compiled scenes.
+#[derive(Debug)]
+pub struct SceneSource {
+    spec: SourceSpec,
+    files: Vec<PathBuf>,
+    gen_cfg: GenConfig,
+    load: LoadOptions,
+    cache: Mutex<HashMap<usize, Arc<Scene>>>,
+    cache_capacity: usize,
+}
+
+impl SceneSource {
+    /// Default number of compiled scenes kept in memory.
+    pub const DEFAULT_CACHE: usize = 2048;
+
+    pub fn open(spec: SourceSpec, gen_cfg: GenConfig, load: LoadOptions) -> Result<SceneSource, SourceError> {
+        let files = match &spec {
+            SourceSpec::Dir(dir) => {
+                let rd = std::fs::read_dir(dir)
+                    .map_err(|source| SourceError::Dir { path: dir.display().to_string(), source })?;
+                let mut files: Vec<PathBuf> = rd
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|p| p.is_file() && p.extension().is_some_and(|e| e == "json"))
+                    .collect();
+                files.sort();
+                if files.is_empty() {
+                    return Err(SourceError::NoFiles(dir.display().to_string()));
+                }
+                files
+            }
+            SourceSpec::Gen { .. } => Vec::new(),
+        };
+        Ok(SceneSource {
+            spec,
+            files,
+            gen_cfg,
+            load,
+            cache: Mutex::new(HashMap::new()),
+            cache_capacity: Self::DEFAULT_CACHE,
+        })
+    }
+
+    /// Parse and open a source string.
+    pub fn parse(s: &str) -> Result<SceneSource, SourceError> {
+        SceneSource::open(s.parse()?, GenConfig::default(), LoadOptions::default())
+    }
+
+    pub fn spec(&self) -> &SourceSpec {
+        &self.spec
+    }
+
+    pub fn len(&self) -> usize {
+        match &self.spec {
+            SourceSpec::Dir(_) => self.files.len(),
+            SourceSpec::Gen { families, seeds } => families.len() * (seeds.end - seeds.start) as usize,
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn gen_of(&self, idx: usize) -> Option<(Family, u64)> {
+        match &self.spec {
+            SourceSpec::Gen { families, seeds } => {
+                Some((families[idx % families.len()], seeds.start + (idx / families.len()) as u64))
+            }
+            SourceSpec::Dir(_) => None,
+        }
+    }
+
+    /// The id of scene `idx`.
+    pub fn id(&self, idx: usize) -> Result<String, SourceError> {
+        if idx >= self.len() {
+            return Err(SourceError::Index { idx, len: self.len() });
+        }
+        Ok(match self.gen_of(idx) {
+            Some((f, seed)) => format!("gen/{}/{seed}", f.as_str()),
+            None => format!(
+                "file:{}",
+                self.files[idx].file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+            ),
+        })
+    }
+
+    /// The index of a scene id in this source.
+    pub fn index_of(&self, id: &str) -> Result<usize, SourceError> {
+        let unknown = || SourceError::UnknownId(id.to_string());
+        match &self.spec {
+            SourceSpec::Gen { families, seeds } => {
+                let mut parts = id.strip_prefix("gen/").ok_or_else(unknown)?.splitn(2, '/');
+                let fam = parts.next().and_then(Family::parse).ok_or_else(unknown)?;
+                let seed: u64 = parts.next().and_then(|s| s.parse().ok()).ok_or_else(unknown)?;
+                let fi = families.iter().position(|&f| f == fam).ok_or_else(unknown)?;
+                if !seeds.contains(&seed) {
+                    return Err(unknown());
+                }
+                Ok((seed - seeds.start) as usize * families.len() + fi)
+            }
+            SourceSpec::Dir(_) => {
+                let stem = id.strip_prefix("file:").ok_or_else(unknown)?;
+                self.files
+                    .iter()
+                    .position(|p| p.file_stem().is_some_and(|s| s.to_string_lossy() == stem))
+                    .ok_or_else(unknown)
+            }
+        }
+    }
+
+    /// Scene `idx`, compiled (from the cache when it is there).
+    pub fn get(&self, idx: usize) -> Result<Arc<Scene>, SourceError> {
+        if idx >= self.len() {
+            return Err(SourceError::Index { idx, len: self.len() });
+        }
+        if let Some(s) = self.cache.lock().ok().and_then(|c| c.get(&idx).cloned()) {
+            return Ok(s);
+        }
+        let scene = match self.gen_of(idx) {
+            Some((f, seed)) => {
+                let file = generate(f, seed, &self.gen_cfg);
+                Scene::compile(&file, format!("gen/{}/{seed}", f.as_str()), &file.name)?
+            }
+            None => Scene::load(&self.files[idx], self.load)?,
+        };
+        let scene = Arc::new(scene);
+        if let Ok(mut c) = self.cache.lock() {
+            if c.len() >= self.cache_capacity
+                && let Some(&k) = c.keys().next()
+            {
+                c.remove(&k);
+            }
+            c.insert(idx, Arc::clone(&scene));
+        }
+        Ok(scene)
+    }
+
+    /// Scene by id.
+    pub fn get_by_id(&self, id: &str) -> Result<Arc<Scene>, SourceError> {
+        self.get(self.index_of(id)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parse_specs() {
+        assert_eq!("dir:/tmp/x".parse::<SourceSpec>().unwrap(), SourceSpec::Dir("/tmp/x".into()));
+        let s: SourceSpec = "gen:cut_in,merge@5..9".parse().unwrap();
+        assert_eq!(s, SourceSpec::Gen { families: vec![Family::CutIn, Family::Merge], seeds: 5..9 });
+        let s: SourceSpec = "gen:*@0..10".parse().unwrap();
+        assert!(matches!(s, SourceSpec::Gen { ref families, .. } if families.len() == 5));
+        for bad in ["", "dir:", "gen:cut_in", "gen:cut_in@3", "gen:cut_in@9..3", "gen:flying@0..3", "http://x"] {
+            assert!(bad.parse::<SourceSpec>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn gen_ids_round_trip_and_cache() {
+        let src = SceneSource::parse("gen:car_following,intersection@10..13").unwrap();
+        assert_eq!(src.len(), 6);
+        for i in 0..src.len() {
+            let id = src.id(i).unwrap();
+            assert_eq!(src.index_of(&id).unwrap(), i);
+        }
+        assert_eq!(src.id(1).unwrap(), "gen/intersection/10");
+        let a = src.get(3).unwrap();
+        let b = src.get(3).unwrap();
+        assert!(Arc::ptr_eq(&a, &b));
+        assert_eq!(a.id, "gen/intersection/11");
+        assert!(src.get(6).is_err());
+        assert!(src.index_of("gen/intersection/99").is_err());
+    }
+}
