@@ -29,6 +29,9 @@ pub struct BenchReport {
     pub agent_steps_per_s: Vec<f64>,
     pub env_steps_per_s: Vec<f64>,
     pub mean_agents_per_env: f64,
+    /// Episodes that ended during the timed repeats, and their mean length in steps.
+    pub episodes: u64,
+    pub mean_episode_len: f64,
     /// Seconds per agent-step of (advance, events, observation), single thread.
     pub phase_s: [f64; 3],
 }
@@ -64,6 +67,7 @@ pub fn run(
     let mut env_sps = Vec::new();
     let mut agents_total = 0u64;
     let mut env_steps_total = 0u64;
+    let (mut episodes, mut episode_steps) = (0u64, 0u64);
     venv.in_pool(|venv| {
         for rep in 0..=cfg.repeats {
             let t0 = Instant::now();
@@ -76,6 +80,10 @@ pub fn run(
                     *a = rng.below(crate::world::dynamics::NUM_ACTIONS as u64) as u16;
                 }
                 venv.step(&actions, &mut hook);
+                if rep > 0 {
+                    episodes += venv.finished.len() as u64;
+                    episode_steps += venv.finished.iter().map(|f| f.length as u64).sum::<u64>();
+                }
             }
             let dt = t0.elapsed().as_secs_f64();
             // Repeat 0 is warm-up.
@@ -93,6 +101,8 @@ pub fn run(
         agent_steps_per_s: agent_sps,
         env_steps_per_s: env_sps,
         mean_agents_per_env: agents_total as f64 / env_steps_total.max(1) as f64,
+        episodes,
+        mean_episode_len: episode_steps as f64 / episodes.max(1) as f64,
         phase_s,
     })
 }

@@ -293,18 +293,21 @@ fn bench(
             "scenes": scenes, "envs": envs, "threads": threads, "control": format!("{control:?}"), "obs_dim": obs.dim(),
             "agent_steps_per_s": rep.agent_steps_per_s, "median_agent_steps_per_s": med,
             "median_env_steps_per_s": median(&rep.env_steps_per_s), "mean_agents_per_env": rep.mean_agents_per_env,
+            "episodes": rep.episodes, "mean_episode_len": rep.mean_episode_len,
             "phase_ns_per_agent_step": {"advance": rep.phase_s[0] * 1e9, "events": rep.phase_s[1] * 1e9, "observation": rep.phase_s[2] * 1e9},
         });
         println!("{j}");
     } else {
         println!(
-            "median {:.0} agent-steps/s ({:.0} env-steps/s, {:.2} agents/env) over {} repeats; min {:.0} max {:.0}",
+            "median {:.0} agent-steps/s ({:.0} env-steps/s, {:.2} agents/env) over {} repeats; min {:.0} max {:.0}; {} episodes ended, mean length {:.1} steps",
             med,
             median(&rep.env_steps_per_s),
             rep.mean_agents_per_env,
             rep.agent_steps_per_s.len(),
             rep.agent_steps_per_s.iter().cloned().fold(f64::INFINITY, f64::min),
-            rep.agent_steps_per_s.iter().cloned().fold(0.0, f64::max)
+            rep.agent_steps_per_s.iter().cloned().fold(0.0, f64::max),
+            rep.episodes,
+            rep.mean_episode_len
         );
         println!(
             "single-thread split per agent-step: advance {:.0} ns ({:.0}%), events {:.0} ns ({:.0}%), observation {:.0} ns ({:.0}%)",

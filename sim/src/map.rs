@@ -118,6 +118,8 @@ pub struct RoadMap {
     pub edges: Vec<([f32; 2], [f32; 2])>,
     /// Observation segments by centre.
     pub segment_grid: Grid,
+    /// Centres of `segment_grid.items`, in the same order (a sequential scan for range queries).
+    pub segment_grid_xy: Vec<[f32; 2]>,
     /// Road-edge segments by bounding box (inflated by the edge half width).
     pub edge_grid: Grid,
     /// `[min_x, min_y, max_x, max_y]` of the map and the object logs, padded by 60 m.
@@ -193,13 +195,15 @@ impl RoadMap {
         let centre_boxes: Vec<[f32; 4]> =
             (0..segments.len()).map(|i| [segments.cx[i], segments.cy[i], segments.cx[i], segments.cy[i]]).collect();
         let segment_grid = Grid::build(bounds, &centre_boxes);
+        let segment_grid_xy =
+            segment_grid.items.iter().map(|&i| [segments.cx[i as usize], segments.cy[i as usize]]).collect();
         let h = EDGE_HALF_WIDTH_M;
         let edge_boxes: Vec<[f32; 4]> = edges
             .iter()
             .map(|(a, b)| [a[0].min(b[0]) - h, a[1].min(b[1]) - h, a[0].max(b[0]) + h, a[1].max(b[1]) + h])
             .collect();
         let edge_grid = Grid::build(bounds, &edge_boxes);
-        RoadMap { polylines, segments, edges, segment_grid, edge_grid, bounds }
+        RoadMap { polylines, segments, edges, segment_grid, segment_grid_xy, edge_grid, bounds }
     }
 }
 

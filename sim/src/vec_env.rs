@@ -46,6 +46,8 @@ struct Slot {
     off_road: bool,
     goal: bool,
     ended: bool,
+    /// Observation slots known to hold zeros.
+    zeroed: Vec<bool>,
 }
 
 impl Slot {
@@ -76,29 +78,31 @@ impl Slot {
         self.off_road |= e.off_road;
         self.goal |= e.goal;
         self.ended = w.is_over();
-        let d = cfg.obs.dim();
         let na = w.num_agents().min(rewards.len());
         for a in 0..rewards.len() {
-            if a < na {
-                rewards[a] = w.reward[a];
-                dones[a] = w.done[a] as u8;
-                write_obs(w, a, &cfg.obs, &mut obs[a * d..(a + 1) * d], &mut self.scratch);
-            } else {
-                rewards[a] = 0.0;
-                dones[a] = 1;
-                obs[a * d..(a + 1) * d].fill(0.0);
-            }
+            (rewards[a], dones[a]) = if a < na { (w.reward[a], w.done[a] as u8) } else { (0.0, 1) };
         }
+        self.observe(obs, cfg);
     }
 
+    /// Write the observation of every live agent; done agents and empty slots get zeros
+    /// (written once, then left as they are).
     fn observe(&mut self, obs: &mut [f32], cfg: &SimConfig) {
         let d = cfg.obs.dim();
-        let na = self.world.num_agents();
-        for a in 0..obs.len() / d {
-            if a < na {
-                write_obs(&self.world, a, &cfg.obs, &mut obs[a * d..(a + 1) * d], &mut self.scratch);
-            } else {
-                obs[a * d..(a + 1) * d].fill(0.0);
+        let w = &self.world;
+        let na = w.num_agents();
+        let slots = obs.len() / d;
+        if self.zeroed.len() < slots {
+            self.zeroed.resize(slots, false);
+        }
+        for a in 0..slots {
+            let out = &mut obs[a * d..(a + 1) * d];
+            if a < na && !w.done[a] {
+                write_obs(w, a, &cfg.obs, out, &mut self.scratch);
+                self.zeroed[a] = false;
+            } else if !self.zeroed[a] {
+                out.fill(0.0);
+                self.zeroed[a] = true;
             }
         }
     }
@@ -171,6 +175,7 @@ impl VecEnv {
                     off_road: false,
                     goal: false,
                     ended: false,
+                    zeroed: Vec::new(),
                 }
             })
             .collect();

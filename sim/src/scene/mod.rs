@@ -106,6 +106,20 @@ pub struct ObjectLogs {
     pub is_expert: Vec<bool>,
     /// Index of the object in the file's `objects` array.
     pub raw_idx: Vec<u32>,
+    /// The same log as array-of-structs, one cache-friendly frame per (object, step), for the
+    /// replay hot path.
+    pub frames: Vec<LogFrame>,
+}
+
+/// One log frame of one object.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LogFrame {
+    pub x: f32,
+    pub y: f32,
+    pub heading: f32,
+    pub vx: f32,
+    pub vy: f32,
+    pub valid: bool,
 }
 
 impl ObjectLogs {
@@ -192,6 +206,14 @@ impl Scene {
                 logs.vx.push(o.velocity[s][0] as f32);
                 logs.vy.push(o.velocity[s][1] as f32);
                 logs.valid.push(o.valid[s]);
+                logs.frames.push(LogFrame {
+                    x: cx(o.position[s].x),
+                    y: cy(o.position[s].y),
+                    heading: crate::math::wrap_angle(o.heading[s] as f32),
+                    vx: o.velocity[s][0] as f32,
+                    vy: o.velocity[s][1] as f32,
+                    valid: o.valid[s],
+                });
             }
             logs.length.push(o.length as f32);
             logs.width.push(o.width as f32);

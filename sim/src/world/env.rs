@@ -298,8 +298,9 @@ impl World {
 
     /// Phase 1 of a step: move controlled agents (bicycle) and replay logged objects.
     pub fn advance(&mut self, actions: &[u16]) {
-        let scene = Arc::clone(&self.scene);
-        let o = &scene.objects;
+        // Borrow the scene through its field (no Arc clone: its refcount is shared by every
+        // env on the scene and would bounce between cores).
+        let o = &self.scene.objects;
         let k = self.step_idx + 1;
         // 1. Controlled agents.
         for a in 0..self.agents.len() {
@@ -327,12 +328,29 @@ impl World {
             let (acc, steer) = decode_action(actions.get(a).copied().unwrap_or(0));
             let mut s = KinState { x: self.x[j], y: self.y[j], heading: self.heading[j], speed: self.speed[j] };
             bicycle_step(&mut s, acc, steer, o.length[j]);
-            self.set_kin(j, s);
+            let (sn, cs) = s.heading.sin_cos();
+            self.x[j] = s.x;
+            self.y[j] = s.y;
+            self.heading[j] = s.heading;
+            self.speed[j] = s.speed;
+            self.vx[j] = s.speed * cs;
+            self.vy[j] = s.speed * sn;
         }
         // 2. Logged objects on their warped clocks.
         for j in 0..o.num_objects {
             if self.agent_of[j] == NOT_AGENT {
-                self.place_log_object(j, k);
+                match replay(o, j, k, self.clock_dv[j], self.clock_shift_steps[j]) {
+                    Some(s) => {
+                        self.x[j] = s.x;
+                        self.y[j] = s.y;
+                        self.heading[j] = s.heading;
+                        self.vx[j] = s.vx;
+                        self.vy[j] = s.vy;
+                        self.speed[j] = (s.vx * s.vx + s.vy * s.vy).sqrt();
+                        self.present[j] = true;
+                    }
+                    None => self.present[j] = false,
+                }
             }
         }
         self.step_idx = k;
@@ -341,7 +359,7 @@ impl World {
     /// Phase 2 of a step: collisions (grid broadphase + parry2d), off-road, goal, reward, and
     /// removal of agents whose episode ended.
     pub fn detect_events(&mut self) {
-        let scene = Arc::clone(&self.scene);
+        let scene = &*self.scene;
         let o = &scene.objects;
         // Broadphase: a brute-force bounding-circle pass for small scenes, the spatial hash
         // grid once there are many objects.

@@ -20,14 +20,28 @@ pub const WIDTH_NORM: f32 = 5.0;
 /// within the cached disc, so the cache changes nothing in the result.
 pub const ROAD_CACHE_MARGIN_M: f32 = 10.0;
 
-/// Cached road-segment candidates of one agent (structure-of-arrays).
+/// A cached road segment: everything the observation needs, in one 24-byte record, so the
+/// per-step loop never touches the (shared, cache-cold) scene arrays.
+#[derive(Clone, Copy, Debug, Default)]
+struct CachedSegment {
+    cx: f32,
+    cy: f32,
+    cos: f32,
+    sin: f32,
+    half_len: f32,
+    kind: u32,
+}
+
+/// Cached road-segment candidates of one agent.
 #[derive(Clone, Debug, Default)]
 struct RoadCache {
     ref_xy: [f32; 2],
     valid: bool,
+    /// Centres, scanned every step (structure-of-arrays for a tight loop).
     cx: Vec<f32>,
     cy: Vec<f32>,
-    idx: Vec<u32>,
+    /// The rest, read only for the selected segments.
+    segs: Vec<CachedSegment>,
 }
 
 /// Reused buffers of one env slot: candidate keys and per-agent road caches. Call
@@ -35,6 +49,7 @@ struct RoadCache {
 #[derive(Clone, Debug, Default)]
 pub struct ObsScratch {
     keys: Vec<u64>,
+    partner_keys: Vec<u64>,
     roads: Vec<RoadCache>,
     scene_ptr: usize,
     reserved_segments: usize,
@@ -45,6 +60,7 @@ impl ObsScratch {
     pub fn reserve(&mut self, num_objects: usize, num_segments: usize) {
         let n = num_objects.max(num_segments);
         self.keys.reserve(n.saturating_sub(self.keys.len()));
+        self.partner_keys.reserve(num_objects.saturating_sub(self.partner_keys.len()));
         self.reserved_segments = self.reserved_segments.max(num_segments);
         for c in &mut self.roads {
             Self::reserve_cache(c, self.reserved_segments);
@@ -61,9 +77,9 @@ impl ObsScratch {
     }
 
     fn reserve_cache(c: &mut RoadCache, n: usize) {
+        c.segs.reserve(n.saturating_sub(c.segs.len()));
         c.cx.reserve(n.saturating_sub(c.cx.len()));
         c.cy.reserve(n.saturating_sub(c.cy.len()));
-        c.idx.reserve(n.saturating_sub(c.idx.len()));
     }
 
     /// Forget cached road candidates (a new episode or scene).
@@ -98,19 +114,27 @@ fn refresh_road_cache(c: &mut RoadCache, map: &crate::map::RoadMap, px: f32, py:
     let g = &map.segment_grid;
     let seg = &map.segments;
     let (x0, y0, x1, y1) = g.cell_range(&[px - rr, py - rr, px + rr, py + rr]);
+    c.segs.clear();
     c.cx.clear();
     c.cy.clear();
-    c.idx.clear();
     for cy in y0..=y1 {
-        for cx in x0..=x1 {
-            for &si in g.cell(cx, cy) {
-                let (sx, sy) = (seg.cx[si as usize], seg.cy[si as usize]);
-                let (dx, dy) = (sx - px, sy - py);
-                if dx * dx + dy * dy <= r2 {
-                    c.cx.push(sx);
-                    c.cy.push(sy);
-                    c.idx.push(si);
-                }
+        let row = cy * g.nx;
+        let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
+        // Cells x0..=x1 of a row are contiguous in the compressed-row layout.
+        for (&si, &[sx, sy]) in g.items[lo..hi].iter().zip(&map.segment_grid_xy[lo..hi]) {
+            let (dx, dy) = (sx - px, sy - py);
+            if dx * dx + dy * dy <= r2 {
+                let si = si as usize;
+                c.cx.push(sx);
+                c.cy.push(sy);
+                c.segs.push(CachedSegment {
+                    cx: sx,
+                    cy: sy,
+                    cos: seg.cos[si],
+                    sin: seg.sin[si],
+                    half_len: seg.half_len[si],
+                    kind: seg.kind[si] as u32,
+                });
             }
         }
     }
@@ -125,10 +149,10 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
     let o = &scene.objects;
     let j = w.agents[a] as usize;
     let (px, py, h) = (w.x[j], w.y[j], w.heading[j]);
-    let (sn, cs) = h.sin_cos();
+    let (sn, cs_h) = h.sin_cos();
     let inv_r = 1.0 / ObsLayout::RADIUS_M;
     // World → ego frame.
-    let to_ego = |dx: f32, dy: f32| (dx * cs + dy * sn, -dx * sn + dy * cs);
+    let to_ego = |dx: f32, dy: f32| (dx * cs_h + dy * sn, -dx * sn + dy * cs_h);
 
     let (gx, gy) = to_ego(o.goal_x[j] - px, o.goal_y[j] - py);
     const INV_SPEED: f32 = 1.0 / SPEED_NORM;
@@ -144,7 +168,7 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
 
     // Partners.
     let r2 = ObsLayout::RADIUS_M * ObsLayout::RADIUS_M;
-    let keys = &mut scratch.keys;
+    let keys = &mut scratch.partner_keys;
     keys.clear();
     for i in 0..o.num_objects {
         if i == j || !w.present[i] {
@@ -182,7 +206,6 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
 
     // Road segments, from the agent's cached candidates.
     let map = &*scene.map;
-    let seg = &map.segments;
     let scene_ptr = std::sync::Arc::as_ptr(&w.scene) as usize;
     if scratch.scene_ptr != scene_ptr {
         scratch.scene_ptr = scene_ptr;
@@ -195,31 +218,35 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
         refresh_road_cache(cache, map, px, py);
     }
     let keys = &mut scratch.keys;
-    keys.clear();
-    for ((&sx, &sy), &si) in cache.cx.iter().zip(&cache.cy).zip(&cache.idx) {
+    // Branch-free compaction into a buffer at least as long as the cache.
+    if keys.len() < cache.cx.len() {
+        keys.resize(cache.cx.len(), 0);
+    }
+    let mut m = 0;
+    for (ci, (&sx, &sy)) in cache.cx.iter().zip(&cache.cy).enumerate() {
         let (dx, dy) = (sx - px, sy - py);
         let d2 = dx * dx + dy * dy;
-        if d2 <= r2 {
-            keys.push(key(d2, si));
-        }
+        keys[m] = key(d2, ci as u32);
+        m += (d2 <= r2) as usize;
     }
+    let keys = &mut keys[..m];
     let nr = select_nearest(keys, layout.num_roads);
     let base = layout.road_offset();
     let rd = ObsLayout::ROAD_DIM;
     for (s, &k) in keys[..nr].iter().enumerate() {
-        let si = (k & 0xFFFF_FFFF) as usize;
+        let cs = &cache.segs[(k & 0xFFFF_FFFF) as usize];
         let slot = &mut out[base + s * rd..base + (s + 1) * rd];
-        let (rx, ry) = to_ego(seg.cx[si] - px, seg.cy[si] - py);
+        let (rx, ry) = to_ego(cs.cx - px, cs.cy - py);
         // Segment direction in the ego frame.
-        let (c, sg) = (seg.cos[si] * cs + seg.sin[si] * sn, -seg.cos[si] * sn + seg.sin[si] * cs);
+        let (c, sg) = (cs.cos * cs_h + cs.sin * sn, -cs.cos * sn + cs.sin * cs_h);
         slot[0] = rx * inv_r;
         slot[1] = ry * inv_r;
-        slot[2] = seg.half_len[si] * INV_SEG;
+        slot[2] = cs.half_len * INV_SEG;
         slot[3] = crate::map::EDGE_HALF_WIDTH_M * INV_SEG;
         slot[4] = c;
         slot[5] = sg;
         slot[6..6 + RoadType::COUNT].fill(0.0);
-        slot[6 + seg.kind[si] as usize] = 1.0;
+        slot[6 + cs.kind as usize] = 1.0;
     }
     out[base + nr * rd..base + layout.num_roads * rd].fill(0.0);
 }

@@ -36,31 +36,25 @@ pub fn replay(logs: &ObjectLogs, obj: usize, k: usize, dv: f32, dt_steps: f32) -
     let i0 = tau.floor() as usize;
     let frac = tau - i0 as f32;
     let base = obj * LOG_STEPS;
-    let a = base + i0;
-    if !logs.valid[a] {
+    let fa = &logs.frames[base + i0];
+    if !fa.valid {
         return None;
     }
     let scale = 1.0 + dv;
     if frac == 0.0 || i0 + 1 >= LOG_STEPS {
-        return Some(ReplayState {
-            x: logs.x[a],
-            y: logs.y[a],
-            heading: logs.heading[a],
-            vx: logs.vx[a] * scale,
-            vy: logs.vy[a] * scale,
-        });
+        return Some(ReplayState { x: fa.x, y: fa.y, heading: fa.heading, vx: fa.vx * scale, vy: fa.vy * scale });
     }
-    let b = a + 1;
-    if !logs.valid[b] {
+    let fb = &logs.frames[base + i0 + 1];
+    if !fb.valid {
         return None;
     }
     let lerp = |p: f32, q: f32| p + (q - p) * frac;
-    let dh = crate::math::wrap_angle(logs.heading[b] - logs.heading[a]);
+    let dh = crate::math::wrap_angle(fb.heading - fa.heading);
     Some(ReplayState {
-        x: lerp(logs.x[a], logs.x[b]),
-        y: lerp(logs.y[a], logs.y[b]),
-        heading: crate::math::wrap_angle(logs.heading[a] + dh * frac),
-        vx: lerp(logs.vx[a], logs.vx[b]) * scale,
-        vy: lerp(logs.vy[a], logs.vy[b]) * scale,
+        x: lerp(fa.x, fb.x),
+        y: lerp(fa.y, fb.y),
+        heading: crate::math::wrap_angle(fa.heading + dh * frac),
+        vx: lerp(fa.vx, fb.vx) * scale,
+        vy: lerp(fa.vy, fb.vy) * scale,
     })
 }
