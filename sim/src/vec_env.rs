@@ -31,6 +31,8 @@ pub struct FinishedEpisode {
     pub off_road: bool,
     pub goal: bool,
     pub truncated: bool,
+    /// Safety metrics of the ego's episode, when the VecEnv tracks them.
+    pub metrics: Option<crate::metrics::EpisodeMetrics>,
 }
 
 /// One env's share of a step: (((slot, obs), (rewards, dones)), actions).
@@ -48,6 +50,8 @@ struct Slot {
     ended: bool,
     /// Observation slots known to hold zeros.
     zeroed: Vec<bool>,
+    /// Per-episode safety metrics of the ego (when enabled).
+    metrics: Option<crate::metrics::MetricsTracker>,
 }
 
 impl Slot {
@@ -56,6 +60,9 @@ impl Slot {
         self.scratch.reserve(scene.objects.num_objects, scene.map.segments.len());
         self.scratch.invalidate();
         self.world.reset(&s.init);
+        if self.metrics.is_some() {
+            self.metrics = Some(crate::metrics::MetricsTracker::new(&self.world));
+        }
         self.seed = s.seed;
         self.collided = false;
         self.off_road = false;
@@ -73,6 +80,9 @@ impl Slot {
     ) {
         let w = &mut self.world;
         w.step(actions);
+        if let Some(m) = self.metrics.as_mut() {
+            m.observe(w);
+        }
         let e = w.events[0];
         self.collided |= e.collided_with.is_some();
         self.off_road |= e.off_road;
@@ -117,6 +127,8 @@ pub struct VecEnv {
     pool: Option<rayon::ThreadPool>,
     /// Step envs in parallel (on `pool`, or on the current pool inside [`VecEnv::in_pool`]).
     parallel: bool,
+    /// Episode metrics are tracked.
+    tracking: bool,
     /// Observations `[E][A][D]` after the last step (of the new episode where one reset).
     pub obs: Vec<f32>,
     /// Rewards `[E][A]` of the last step.
@@ -128,6 +140,10 @@ pub struct VecEnv {
     pub truncated: Vec<u8>,
     /// Episodes that ended at the last step.
     pub finished: Vec<FinishedEpisode>,
+    /// `[E][A][D]`: for envs with `truncated[e] == 1`, the observation of the episode's final
+    /// state (the value bootstrap at a time-limit end; `obs` already holds the next episode's
+    /// first observation). Stale elsewhere.
+    pub final_obs: Vec<f32>,
 }
 
 /// A VecEnv construction error.
@@ -176,6 +192,7 @@ impl VecEnv {
                     goal: false,
                     ended: false,
                     zeroed: Vec::new(),
+                    metrics: None,
                 }
             })
             .collect();
@@ -186,6 +203,7 @@ impl VecEnv {
             slots,
             agents_per_env,
             parallel: pool.is_some(),
+            tracking: false,
             pool,
             obs: vec![0.0; n * d],
             rewards: vec![0.0; n],
@@ -193,6 +211,7 @@ impl VecEnv {
             terminated: vec![0; num_envs],
             truncated: vec![0; num_envs],
             finished: Vec::with_capacity(num_envs),
+            final_obs: vec![0.0; n * d],
         };
         for (slot, obs) in v.slots.iter_mut().zip(v.obs.chunks_mut(agents_per_env * d)) {
             slot.observe(obs, &cfg);
@@ -232,6 +251,17 @@ impl VecEnv {
             s.scratch.reserve(num_objects, num_segments);
             s.scratch.reserve_agents(self.agents_per_env);
         }
+    }
+
+    /// Track NC/DAC/TTC/EP/km of every episode from now on (reported in
+    /// [`FinishedEpisode::metrics`]); costs a little per step.
+    pub fn track_metrics(&mut self) {
+        for s in &mut self.slots {
+            if s.metrics.is_none() {
+                s.metrics = Some(crate::metrics::MetricsTracker::new(&s.world));
+            }
+        }
+        self.tracking = true;
     }
 
     /// Run `f` on this env's pool (inline when single-threaded). Stepping from inside avoids
@@ -301,7 +331,16 @@ impl VecEnv {
                 off_road: slot.off_road,
                 goal: slot.goal,
                 truncated,
+                metrics: slot.metrics.take().map(|m| m.finish(w)),
             });
+            if slot.metrics.is_none() && self.tracking {
+                // Re-armed by `start` below.
+                slot.metrics = Some(crate::metrics::MetricsTracker::new(w));
+            }
+            if truncated {
+                let r = e * a * d..(e + 1) * a * d;
+                self.final_obs[r.clone()].copy_from_slice(&self.obs[r]);
+            }
             let next = hook(e);
             slot.start(&next);
             slot.observe(&mut self.obs[e * a * d..(e + 1) * a * d], &cfg);

@@ -1,0 +1,7 @@
+//! `tpsp-actor`: the actor role. [`collect`] is the synchronous core — E envs stepped with
+//! batched inference by π_θ̄, each step written straight into a trajectory chunk.
+
+#![forbid(unsafe_code)]
+
+pub mod collect;
+pub mod eval;

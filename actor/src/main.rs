@@ -1,0 +1,341 @@
+//! `actor`: joins the coordinator, keeps its lease, follows policy versions, prefetches scene
+//! assignments, runs E envs with batched inference and publishes each filled trajectory chunk
+//! over iceoryx2; reports finished episodes to the coordinator.
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use clap::Parser;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use tpsp_actor::collect::{CollectTimes, Collector};
+use tpsp_policy::Policy;
+use tpsp_proto::chunk::{ChunkLayout, ChunkMeta, ChunkWriter};
+use tpsp_proto::client::{CoordinatorClient, connect, fetch_policy};
+use tpsp_proto::config::RunConfig;
+use tpsp_proto::shm::ChunkPublisher;
+use tpsp_proto::v1;
+use tpsp_sim::perturb::{Perturbation, apply};
+use tpsp_sim::rng::Rng;
+use tpsp_sim::source::SceneSource;
+use tpsp_sim::vec_env::{EpisodeStart, FinishedEpisode, VecEnv};
+
+#[derive(Parser, Debug)]
+#[command(name = "actor", version, about = "TPSP actor: a sim shard feeding the learner, and evaluation rollouts")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(clap::Subcommand, Debug)]
+enum Cmd {
+    /// Join a coordinator and collect trajectories for its learner.
+    Run(Args),
+    /// Evaluate a policy checkpoint greedily on a scene source; prints a table, writes JSON.
+    Eval {
+        /// A policy snapshot (runs/<name>/checkpoints/policy-v<N>.safetensors).
+        #[arg(long)]
+        policy: std::path::PathBuf,
+        /// Scene source: dir:PATH or gen:FAMILY[,…]@A..B.
+        #[arg(long)]
+        scenes: String,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Write the report as JSON here.
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+        /// Observation preset the policy was trained with: default | gpudrive.
+        #[arg(long, default_value = "default")]
+        obs: String,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+}
+
+#[derive(clap::Args, Debug)]
+struct Args {
+    #[arg(long, default_value = "http://127.0.0.1:50061")]
+    coordinator: String,
+    #[arg(long, default_value = "actor-0")]
+    name: String,
+    /// Actor index (for the chunk header and the random streams).
+    #[arg(long, default_value_t = 0)]
+    id: u32,
+}
+
+fn main() -> std::process::ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false).init();
+    let result = match Cli::parse().cmd {
+        Cmd::Run(args) => run(args),
+        Cmd::Eval { policy, scenes, episodes, out, obs, threads } => {
+            eval(&policy, &scenes, episodes, out.as_deref(), &obs, threads)
+        }
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
+fn eval(
+    policy: &std::path::Path,
+    scenes: &str,
+    episodes: usize,
+    out: Option<&std::path::Path>,
+    obs: &str,
+    threads: usize,
+) -> Result<()> {
+    let layout =
+        tpsp_sim::ObsLayout::preset(obs).with_context(|| format!("unknown --obs {obs:?} (default | gpudrive)"))?;
+    let bytes = std::fs::read(policy).with_context(|| format!("reading {}", policy.display()))?;
+    let (p, meta) = Policy::from_snapshot(&bytes, &layout, &Device::Cpu)
+        .with_context(|| format!("loading {}", policy.display()))?;
+    let source = SceneSource::parse(scenes)?;
+    let sim = tpsp_sim::SimConfig { obs: layout, ..Default::default() };
+    let report = tpsp_actor::eval::evaluate(&p, meta.policy_version, &source, scenes, episodes, sim, threads)?;
+    print!("{}", report.table());
+    if let Some(path) = out {
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// Messages from the control-plane thread to the sim loop.
+enum Control {
+    Policy(u64, Vec<u8>),
+}
+
+fn episode_summary(f: &FinishedEpisode, scene_id: &str, version: u64) -> v1::EpisodeSummary {
+    let m = f.metrics.unwrap_or_default();
+    v1::EpisodeSummary {
+        scene_id: scene_id.to_string(),
+        policy_version: version,
+        episode_return: f.ego_return,
+        length: f.length,
+        collided: f.collided,
+        off_road: f.off_road,
+        goal: f.goal,
+        truncated: f.truncated,
+        nc: m.nc,
+        dac: m.dac,
+        ttc: m.ttc,
+        ep: m.ep,
+        km: m.km,
+    }
+}
+
+fn run(args: Args) -> Result<()> {
+    // A runtime thread of its own: tonic's connection tasks must run while the sim loop works.
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let mut client: CoordinatorClient = rt.block_on(connect(&args.coordinator, Duration::from_secs(60)))?;
+    let join = rt
+        .block_on(client.join(v1::JoinRequest {
+            role: v1::Role::Actor as i32,
+            name: args.name.clone(),
+            obs_layout_hash: 0,
+        }))
+        .context("joining the coordinator")?
+        .into_inner();
+    let cfg = RunConfig::from_layers(&[&join.config_toml], &[]).context("the coordinator's config")?;
+    let a = cfg.actor.clone();
+    let (num_envs, num_steps) = (a.num_envs as usize, a.chunk_steps as usize);
+    let layout = cfg.sim.obs;
+    let device = Device::Cpu;
+    tracing::info!(worker_id = join.worker_id, run_id = %join.run_id, num_envs, num_steps, "joined");
+
+    // The first policy: wait until the learner has published one.
+    let (mut version, bytes) = loop {
+        match rt.block_on(fetch_policy(&mut client, 0)) {
+            Ok(v) => break v,
+            Err(e) => {
+                tracing::info!("waiting for the first policy: {e}");
+                std::thread::sleep(Duration::from_millis(500));
+            }
+        }
+    };
+    let (mut policy, _) = Policy::from_snapshot(&bytes, &layout, &device)?;
+    tracing::info!(version, "policy loaded");
+
+    // Control plane on its own thread: heartbeats, policy versions, scene prefetch, reports.
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ctl_tx, ctl_rx) = mpsc::channel::<Control>();
+    let prefetch = (a.scene_prefetch as usize).max(1);
+    let (scene_tx, mut scene_rx) = tokio::sync::mpsc::channel::<(EpisodeStart, String)>(prefetch * 4);
+    let (report_tx, mut report_rx) = tokio::sync::mpsc::unbounded_channel::<(Vec<v1::EpisodeSummary>, u64)>();
+    let source = Arc::new(SceneSource::parse(&cfg.run.scenes).context("run.scenes")?);
+    {
+        let (stop, client, worker_id, lease) = (stop.clone(), client.clone(), join.worker_id, join.lease_ms);
+        let source = source.clone();
+        let handle = rt.handle().clone();
+        std::thread::Builder::new().name("actor-ctl".into()).spawn(move || {
+            handle.block_on(async move {
+                let mut hb = client.clone();
+                let stop_hb = stop.clone();
+                tokio::spawn(async move {
+                    loop {
+                        tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
+                        match hb.heartbeat(v1::HeartbeatRequest { worker_id }).await {
+                            Ok(r) if r.get_ref().stop => stop_hb.store(true, Ordering::SeqCst),
+                            Ok(_) => {}
+                            Err(e) => tracing::warn!("heartbeat: {e}"),
+                        }
+                    }
+                });
+                let mut watch_client = client.clone();
+                let ctl = ctl_tx.clone();
+                tokio::spawn(async move {
+                    let mut after = version;
+                    loop {
+                        let stream = watch_client.watch_policy(v1::WatchPolicyRequest { after_version: after }).await;
+                        let Ok(stream) = stream else {
+                            tokio::time::sleep(Duration::from_secs(1)).await;
+                            continue;
+                        };
+                        let mut stream = stream.into_inner();
+                        while let Ok(Some(v)) = stream.message().await {
+                            if v.version <= after {
+                                continue;
+                            }
+                            match fetch_policy(&mut watch_client, v.version).await {
+                                Ok((ver, bytes)) => {
+                                    after = ver;
+                                    if ctl.send(Control::Policy(ver, bytes)).is_err() {
+                                        return;
+                                    }
+                                }
+                                Err(e) => tracing::warn!("fetching version {}: {e}", v.version),
+                            }
+                        }
+                        tokio::time::sleep(Duration::from_millis(200)).await;
+                    }
+                });
+                let mut rep_client = client.clone();
+                tokio::spawn(async move {
+                    while let Some((episodes, env_steps)) = report_rx.recv().await {
+                        if let Err(e) = rep_client
+                            .report_episodes(v1::ReportEpisodesRequest { worker_id, episodes, env_steps })
+                            .await
+                        {
+                            tracing::warn!("report: {e}");
+                        }
+                    }
+                });
+                // Scene prefetch: keeps the sim loop's queue full, loading scenes here.
+                let mut sc = client.clone();
+                while !stop.load(Ordering::SeqCst) {
+                    let reply = sc
+                        .sample_scenes(v1::SampleScenesRequest { worker_id, count: prefetch as u32, policy_version: 0 })
+                        .await;
+                    let scenes = match reply {
+                        Ok(r) => r.into_inner().scenes,
+                        Err(e) => {
+                            tracing::warn!("sample_scenes: {e}");
+                            tokio::time::sleep(Duration::from_millis(500)).await;
+                            continue;
+                        }
+                    };
+                    for s in scenes {
+                        let start = source
+                            .get(s.scene_index as usize)
+                            .map_err(anyhow::Error::from)
+                            .and_then(|scene| Ok(apply(&scene, &Perturbation::ZERO)?));
+                        match start {
+                            Ok(init) => {
+                                // Waits while the queue is full.
+                                if scene_tx.send((EpisodeStart { init, seed: s.seed }, s.scene_id)).await.is_err() {
+                                    return;
+                                }
+                            }
+                            Err(e) => tracing::warn!("scene {}: {e}", s.scene_id),
+                        }
+                    }
+                }
+            });
+        })?;
+    }
+
+    // The sim loop. `scene_ids[e]` names env e's current scene; when an episode ends the hook
+    // moves the old id to `ended_ids` (hook calls come in the same order as `finished`).
+    let mut scene_ids: Vec<String> = vec![String::new(); num_envs];
+    let mut ended_ids: Vec<String> = Vec::new();
+    let mut next = |e: usize, ids: &mut Vec<String>, ended: Option<&mut Vec<String>>| -> EpisodeStart {
+        match scene_rx.blocking_recv() {
+            Some((s, id)) => {
+                let old = std::mem::replace(&mut ids[e], id);
+                if let Some(ended) = ended {
+                    ended.push(old);
+                }
+                s
+            }
+            None => {
+                tracing::error!("the scene queue closed: the control thread has stopped");
+                std::process::exit(3);
+            }
+        }
+    };
+    let mut venv = VecEnv::new(cfg.sim, num_envs, 1, a.sim_threads as usize, |e| next(e, &mut scene_ids, None))?;
+    venv.track_metrics();
+    let chunk = ChunkLayout::new(num_envs, num_steps, layout.dim())?;
+    let mut publisher = ChunkPublisher::open(&join.run_id, args.id, chunk.total_bytes())?;
+    let mut rng = Rng::stream(cfg.run.seed, 0xAC70_0000 + args.id as u64);
+    let mut collector = Collector::default();
+    let mut finished = Vec::new();
+    let mut times = CollectTimes::default();
+    let (mut seq, t_start) = (0u64, Instant::now());
+    let mut publish_s = 0.0;
+    while !stop.load(Ordering::SeqCst) && !publisher.termination_requested() {
+        while let Ok(Control::Policy(v, bytes)) = ctl_rx.try_recv() {
+            match policy.load_weights_from(&bytes) {
+                Ok(_) => version = v,
+                Err(e) => tracing::error!("policy version {v} refused: {e}"),
+            }
+        }
+        let mut loan = publisher.loan(chunk.total_bytes())?;
+        let meta = ChunkMeta { run_id_hash: join.run_id_hash, actor_id: args.id, policy_version: version, seq_no: seq };
+        let mut w = ChunkWriter::new(loan.bytes_mut(), chunk, &meta)?;
+        finished.clear();
+        ended_ids.clear();
+        collector.fill(
+            &mut venv,
+            &policy,
+            &mut rng,
+            &mut w,
+            num_steps,
+            |e| next(e, &mut scene_ids, Some(&mut ended_ids)),
+            &mut finished,
+            &mut times,
+        )?;
+        w.finish();
+        let t0 = Instant::now();
+        publisher.publish(loan)?;
+        publish_s += t0.elapsed().as_secs_f64();
+        seq += 1;
+        let reports: Vec<v1::EpisodeSummary> =
+            finished.iter().zip(&ended_ids).map(|(f, id)| episode_summary(f, id, version)).collect();
+        let _ = report_tx.send((reports, (num_envs * num_steps) as u64));
+        if seq % 20 == 0 {
+            let el = t_start.elapsed().as_secs_f64();
+            tracing::info!(
+                seq,
+                version,
+                "perf/env_steps_per_s" = (seq as usize * num_envs * num_steps) as f64 / el,
+                "perf/inference_fraction" = times.inference_s / el,
+                "perf/sim_fraction" = times.sim_s / el,
+                "perf/publish_fraction" = publish_s / el,
+                "chunks published"
+            );
+        }
+    }
+    tracing::info!(seq, "stopping");
+    drop(rt);
+    Ok(())
+}

@@ -1,0 +1,13 @@
+//! `tpsp-coordinator`: the coordinator role. [`state`] is the synchronous core (membership,
+//! policy store, scene sampler, per-version statistics), [`service`] the `tpsp.v1.Coordinator`
+//! gRPC layer over it, [`rundir`] the run directory, [`supervisor`] the process supervisor of
+//! `coordinator up`, and [`server`] wires the service onto a TCP listener.
+
+#![forbid(unsafe_code)]
+
+pub mod plot;
+pub mod rundir;
+pub mod server;
+pub mod service;
+pub mod state;
+pub mod supervisor;

@@ -1,0 +1,430 @@
+//! `coordinator`: the front door of a TPSP run — `up` (serve, spawn and supervise the roles),
+//! `stats`, `eval` and `plot`.
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tpsp_coordinator::rundir::RunDir;
+use tpsp_coordinator::service::CoordinatorService;
+use tpsp_coordinator::state::Core;
+use tpsp_coordinator::supervisor::{ChildSpec, RestartPolicy, SuperviseEvent, Supervisor, sibling_binary};
+use tpsp_proto::config::RunConfig;
+use tpsp_proto::v1;
+use tpsp_sim::source::SceneSource;
+
+/// The embedded default run: vanilla PPO on generated scenes with the single_host preset.
+const DEFAULT_CONFIG: &str = include_str!("../../configs/vanilla_ppo.toml");
+
+#[derive(Parser, Debug)]
+#[command(name = "coordinator", version, about = "TPSP coordinator: run, watch and evaluate training")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Serve the coordinator and run the learner and actors as supervised child processes.
+    Up {
+        /// A config file layered over the embedded default.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Override one key, e.g. --set learner.lr=1e-4 (repeatable).
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        /// Shorthand for --set run.env_steps=N.
+        #[arg(long)]
+        env_steps: Option<u64>,
+        /// Run directory (default runs/<name>-<unix time>).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Continue the run in DIR from its last checkpoint.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Serve only: spawn nothing and wait for workers started elsewhere.
+        #[arg(long)]
+        serve_only: bool,
+        /// Listen address (overrides coordinator.addr; port 0 picks a free port).
+        #[arg(long)]
+        addr: Option<SocketAddr>,
+        /// Skip the held-out evaluation at the end.
+        #[arg(long)]
+        no_eval: bool,
+    },
+    /// Evaluate a policy checkpoint on held-out scenes (runs `actor eval` as a process).
+    Eval {
+        /// A policy snapshot (runs/<name>/checkpoints/policy-v<N>.safetensors).
+        #[arg(long)]
+        policy: PathBuf,
+        /// Scene source: dir:PATH or gen:FAMILY[,…]@A..B.
+        #[arg(long)]
+        scenes: String,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Where to write the JSON report (default: next to the policy, eval-<stem>.json).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Write PNG learning curves of a run directory to RUN_DIR/plots/.
+    Plot { run_dir: PathBuf },
+    /// Show a running coordinator's stats.
+    Stats {
+        #[arg(long, default_value = "http://127.0.0.1:50061")]
+        addr: String,
+        /// Keep printing, once a second.
+        #[arg(long)]
+        watch: bool,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn run() -> Result<()> {
+    let cli = Cli::parse();
+    let rt =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().thread_name("coord-rt").build()?;
+    match cli.cmd {
+        Cmd::Up { config, sets, env_steps, run_dir, resume, serve_only, addr, no_eval } => {
+            rt.block_on(up(config, sets, env_steps, run_dir, resume, serve_only, addr, no_eval))
+        }
+        Cmd::Stats { addr, watch, json } => rt.block_on(stats(addr, watch, json)),
+        Cmd::Eval { policy, scenes, episodes, out } => {
+            let out = out.unwrap_or_else(|| {
+                policy.with_file_name(format!(
+                    "eval-{}.json",
+                    policy.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+                ))
+            });
+            run_eval(&policy, &scenes, episodes, &out)
+        }
+        Cmd::Plot { run_dir } => {
+            let (_, ranges) = tpsp_coordinator::plot::plot(&run_dir)?;
+            for r in ranges {
+                println!("{r}");
+            }
+            Ok(())
+        }
+    }
+}
+
+fn resolve_config(
+    config: Option<&Path>,
+    resume: Option<&Path>,
+    mut sets: Vec<String>,
+    env_steps: Option<u64>,
+) -> Result<RunConfig> {
+    let mut layers = vec![DEFAULT_CONFIG.to_string()];
+    if let Some(dir) = resume {
+        layers.push(
+            std::fs::read_to_string(dir.join("config.toml"))
+                .with_context(|| format!("reading {}/config.toml", dir.display()))?,
+        );
+    }
+    if let Some(p) = config {
+        layers.push(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?);
+    }
+    if let Some(n) = env_steps {
+        sets.push(format!("run.env_steps={n}"));
+    }
+    let refs: Vec<&str> = layers.iter().map(String::as_str).collect();
+    Ok(RunConfig::from_layers(&refs, &sets)?)
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn up(
+    config: Option<PathBuf>,
+    sets: Vec<String>,
+    env_steps: Option<u64>,
+    run_dir: Option<PathBuf>,
+    resume: Option<PathBuf>,
+    serve_only: bool,
+    addr: Option<SocketAddr>,
+    no_eval: bool,
+) -> Result<()> {
+    let mut cfg = resolve_config(config.as_deref(), resume.as_deref(), sets, env_steps)?;
+    if let Some(a) = addr {
+        cfg.coordinator.addr = a.to_string();
+    }
+    let root = match (&resume, run_dir) {
+        (Some(r), _) => r.clone(),
+        (None, Some(d)) => d,
+        (None, None) => {
+            let t =
+                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+            PathBuf::from("runs").join(format!("{}-{t}", cfg.run.name))
+        }
+    };
+    let rundir = RunDir::create(&root, &cfg.to_toml(), resume.is_some())
+        .with_context(|| format!("creating the run directory {}", root.display()))?;
+    let run_id = format!("{}-{}", cfg.run.name, std::process::id());
+    let source = Arc::new(SceneSource::parse(&cfg.run.scenes).context("run.scenes")?);
+    let listen: SocketAddr = cfg.coordinator.addr.parse().context("coordinator.addr")?;
+    let (listener, bound) =
+        tpsp_coordinator::server::bind(listen).await.with_context(|| format!("binding {listen}"))?;
+    cfg.coordinator.addr = bound.to_string();
+    let budget = cfg.run.env_steps;
+    let svc = CoordinatorService::new(Core::new(cfg.clone(), run_id.clone(), source, Some(rundir.clone())));
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(tpsp_coordinator::server::serve(listener, svc.clone(), async {
+        let _ = stop_rx.await;
+    }));
+    eprintln!("coordinator: run {run_id} serving on {bound}; run directory {}", root.display());
+
+    let mut sup = if serve_only {
+        eprintln!("coordinator: --serve-only: waiting for workers started elsewhere");
+        None
+    } else {
+        let coord = format!("http://{bound}");
+        let mut specs = vec![ChildSpec {
+            role: "learner".into(),
+            id: 0,
+            program: sibling_binary("learner"),
+            args: vec![
+                "--coordinator".into(),
+                coord.clone(),
+                "--name".into(),
+                "learner-0".into(),
+                "--run-dir".into(),
+                root.display().to_string(),
+            ],
+            log: rundir.log_path("learner", 0),
+        }];
+        for i in 0..cfg.actor.num_actors {
+            specs.push(ChildSpec {
+                role: "actor".into(),
+                id: i,
+                program: sibling_binary("actor"),
+                args: vec![
+                    "run".into(),
+                    "--coordinator".into(),
+                    coord.clone(),
+                    "--name".into(),
+                    format!("actor-{i}"),
+                    "--id".into(),
+                    i.to_string(),
+                ],
+                log: rundir.log_path("actor", i),
+            });
+        }
+        for s in &specs {
+            if !s.program.exists() {
+                bail!(
+                    "{} not found next to the coordinator ({}); build the workspace: cargo build --release",
+                    s.role,
+                    s.program.display()
+                );
+            }
+        }
+        let policy = RestartPolicy {
+            max_restarts: cfg.coordinator.max_restarts,
+            window: Duration::from_secs(cfg.coordinator.restart_window_s as u64),
+            base_backoff: Duration::from_millis(500),
+            max_backoff: Duration::from_secs(10),
+        };
+        let s = Supervisor::start(specs, policy)?;
+        for (n, pid) in s.pids() {
+            eprintln!("coordinator: started {n} (pid {pid})");
+        }
+        Some(s)
+    };
+
+    let started = Instant::now();
+    let mut last_print = Instant::now() - Duration::from_secs(10);
+    let mut interrupted = false;
+    let mut failure: Option<anyhow::Error> = None;
+    let mut ctrl_c = Box::pin(tokio::signal::ctrl_c());
+    loop {
+        tokio::select! {
+            _ = &mut ctrl_c => { interrupted = true; eprintln!("\ncoordinator: interrupted; stopping gracefully (final checkpoint)…"); }
+            _ = tokio::time::sleep(Duration::from_millis(250)) => {}
+        }
+        if interrupted {
+            break;
+        }
+        if let Some(s) = sup.as_mut() {
+            match s.poll() {
+                Ok(events) => {
+                    for e in events {
+                        match e {
+                            SuperviseEvent::Exited { name, status, restart_in } => eprintln!(
+                                "\ncoordinator: {name} exited ({status}); restarting in {:.1} s",
+                                restart_in.as_secs_f64()
+                            ),
+                            SuperviseEvent::Restarted { name, pid } => {
+                                eprintln!("coordinator: restarted {name} (pid {pid})")
+                            }
+                        }
+                    }
+                }
+                Err(e) => {
+                    failure = Some(e.into());
+                    break;
+                }
+            }
+        }
+        let (st, done) = {
+            let mut c = svc.core();
+            c.expire();
+            (c.stats(), c.budget_reached())
+        };
+        if last_print.elapsed() >= Duration::from_secs(2) {
+            last_print = Instant::now();
+            eprint!(
+                "\rv{:<5} steps {:>10}/{budget}  sps {:>7.0}  return {:>7.3}  collision {:>5.1}%  off-road {:>5.1}%  goal {:>5.1}%  workers {}   ",
+                st.policy_version,
+                st.env_steps,
+                st.sps,
+                st.mean_return,
+                100.0 * st.collision_rate,
+                100.0 * st.off_road_rate,
+                100.0 * st.goal_rate,
+                st.workers.len()
+            );
+        }
+        if done {
+            eprintln!("\ncoordinator: step budget reached; stopping workers");
+            break;
+        }
+    }
+    // Graceful stop: heartbeats now answer stop = true; give the learner time to checkpoint.
+    svc.core().stopping = true;
+    if let Some(s) = sup.as_mut()
+        && !s.wait_all(Duration::from_secs(30))
+    {
+        eprintln!("coordinator: some workers did not stop within 30 s; terminating them");
+        s.shutdown(Duration::from_secs(5));
+    }
+    let st = {
+        let mut c = svc.core();
+        c.finish();
+        c.stats()
+    };
+    let _ = stop_tx.send(());
+    let _ = server.await;
+    eprintln!(
+        "coordinator: {} after {:.0} s: {} versions, {} env steps ({:.0} steps/s overall), {} episodes, last version: return {:.3}, collision {:.1}%, off-road {:.1}%, goal {:.1}%; restarts {}",
+        if interrupted {
+            "interrupted"
+        } else if failure.is_some() {
+            "failed"
+        } else {
+            "finished"
+        },
+        started.elapsed().as_secs_f64(),
+        st.policy_version,
+        st.env_steps,
+        st.env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9),
+        st.episodes,
+        st.mean_return,
+        100.0 * st.collision_rate,
+        100.0 * st.off_road_rate,
+        100.0 * st.goal_rate,
+        sup.as_ref().map(|s| s.total_restarts()).unwrap_or(0)
+    );
+    eprintln!("coordinator: metrics in {}", root.join("metrics.csv").display());
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    match tpsp_coordinator::plot::plot(&root) {
+        Ok((files, _)) => eprintln!("coordinator: {} learning curves in {}", files.len(), root.join("plots").display()),
+        Err(e) => eprintln!("coordinator: no learning curves: {e:#}"),
+    }
+    if !no_eval && !interrupted {
+        let ckpt = root.join("checkpoints");
+        let latest: Option<u64> = std::fs::read_to_string(ckpt.join("latest")).ok().and_then(|s| s.trim().parse().ok());
+        let Some(v) = latest else {
+            bail!("no checkpoint was written, so there is nothing to evaluate (see {})", root.join("logs").display());
+        };
+        for (label, version) in [("initial", 1u64), ("final", v)] {
+            let policy = ckpt.join(format!("policy-v{version}.safetensors"));
+            if !policy.exists() {
+                eprintln!("coordinator: {} is missing; skipping the {label} evaluation", policy.display());
+                continue;
+            }
+            eprintln!(
+                "coordinator: evaluating the {label} policy (v{version}) on {} ({} episodes)",
+                cfg.run.eval_scenes, cfg.run.eval_episodes
+            );
+            run_eval(
+                &policy,
+                &cfg.run.eval_scenes,
+                cfg.run.eval_episodes as usize,
+                &root.join("eval").join(format!("{label}.json")),
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// Run `actor eval` as a child process, its table on our stdout.
+fn run_eval(policy: &Path, scenes: &str, episodes: usize, out: &Path) -> Result<()> {
+    let actor = sibling_binary("actor");
+    let status = std::process::Command::new(&actor)
+        .args(["eval", "--policy"])
+        .arg(policy)
+        .args(["--scenes", scenes, "--episodes", &episodes.to_string(), "--out"])
+        .arg(out)
+        .status()
+        .with_context(|| format!("starting {}", actor.display()))?;
+    if !status.success() {
+        bail!("actor eval failed ({status})");
+    }
+    Ok(())
+}
+
+async fn stats(addr: String, watch: bool, json: bool) -> Result<()> {
+    let mut client = v1::coordinator_client::CoordinatorClient::connect(addr.clone())
+        .await
+        .with_context(|| format!("connecting to {addr}"))?;
+    loop {
+        let s = client.get_stats(v1::GetStatsRequest {}).await?.into_inner();
+        if json {
+            let workers: Vec<_> = s.workers.iter().map(|w| serde_json::json!({"worker_id": w.worker_id, "role": w.role, "name": w.name, "last_seen_ms": w.last_seen_ms})).collect();
+            println!(
+                "{}",
+                serde_json::json!({"run_id": s.run_id, "policy_version": s.policy_version, "env_steps": s.env_steps, "km": s.km, "sps": s.sps, "episodes": s.episodes,
+                    "return": s.mean_return, "collision_rate": s.collision_rate, "off_road_rate": s.off_road_rate, "goal_rate": s.goal_rate,
+                    "nc": s.nc, "dac": s.dac, "ttc": s.ttc, "ep": s.ep, "elapsed_s": s.elapsed_s, "stopping": s.stopping, "workers": workers})
+            );
+        } else {
+            println!(
+                "run {}  v{}  steps {}  sps {:.0}  episodes {}  return {:.3}  collision {:.1}%  off-road {:.1}%  goal {:.1}%  NC {:.3} DAC {:.3} TTC {:.3} EP {:.3}  workers {}",
+                s.run_id,
+                s.policy_version,
+                s.env_steps,
+                s.sps,
+                s.episodes,
+                s.mean_return,
+                100.0 * s.collision_rate,
+                100.0 * s.off_road_rate,
+                100.0 * s.goal_rate,
+                s.nc,
+                s.dac,
+                s.ttc,
+                s.ep,
+                s.workers.len()
+            );
+        }
+        if !watch {
+            return Ok(());
+        }
+        tokio::time::sleep(Duration::from_secs(1)).await;
+    }
+}

@@ -1,0 +1,151 @@
+//! The run directory `runs/<name>/` (ARCHITECTURE §9): the resolved `config.toml`,
+//! `metrics.csv` (one row per policy version), `checkpoints/`, `logs/<role>-<id>.log`, `eval/`.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Columns of `metrics.csv`, in order.
+pub const METRICS_COLUMNS: &[&str] = &[
+    "version",
+    "env_steps",
+    "km",
+    "sps",
+    "episodes",
+    "return",
+    "collision_rate",
+    "off_road_rate",
+    "goal_rate",
+    "nc",
+    "dac",
+    "ttc",
+    "ep",
+    "elapsed_s",
+];
+
+/// One `metrics.csv` row.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct MetricsRow {
+    pub version: u64,
+    pub env_steps: u64,
+    pub km: f64,
+    pub sps: f64,
+    pub episodes: u64,
+    pub mean_return: f64,
+    pub collision_rate: f64,
+    pub off_road_rate: f64,
+    pub goal_rate: f64,
+    pub nc: f64,
+    pub dac: f64,
+    pub ttc: f64,
+    pub ep: f64,
+    pub elapsed_s: f64,
+}
+
+impl MetricsRow {
+    fn csv(&self) -> String {
+        // Rates over zero episodes are unknown, not zero: leave them empty.
+        let rate = |v: f64| if self.episodes == 0 { String::new() } else { format!("{v:.6}") };
+        format!(
+            "{},{},{:.4},{:.1},{},{},{},{},{},{},{},{},{},{:.2}\n",
+            self.version,
+            self.env_steps,
+            self.km,
+            self.sps,
+            self.episodes,
+            rate(self.mean_return),
+            rate(self.collision_rate),
+            rate(self.off_road_rate),
+            rate(self.goal_rate),
+            rate(self.nc),
+            rate(self.dac),
+            rate(self.ttc),
+            rate(self.ep),
+            self.elapsed_s
+        )
+    }
+}
+
+/// An open run directory.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    pub root: PathBuf,
+}
+
+impl RunDir {
+    /// Create (or reopen, with `resume`) `root` and its sub-folders.
+    pub fn create(root: &Path, config_toml: &str, resume: bool) -> std::io::Result<RunDir> {
+        if root.join("metrics.csv").exists() && !resume {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::AlreadyExists,
+                format!(
+                    "{} already holds a run; pass --resume {} to continue it, or choose another --run-dir",
+                    root.display(),
+                    root.display()
+                ),
+            ));
+        }
+        for sub in ["checkpoints", "logs", "eval"] {
+            std::fs::create_dir_all(root.join(sub))?;
+        }
+        std::fs::write(root.join("config.toml"), config_toml)?;
+        let metrics = root.join("metrics.csv");
+        if !metrics.exists() {
+            std::fs::write(&metrics, format!("{}\n", METRICS_COLUMNS.join(",")))?;
+        }
+        Ok(RunDir { root: root.to_path_buf() })
+    }
+
+    pub fn checkpoints(&self) -> PathBuf {
+        self.root.join("checkpoints")
+    }
+
+    pub fn log_path(&self, role: &str, id: u32) -> PathBuf {
+        self.root.join("logs").join(format!("{role}-{id}.log"))
+    }
+
+    /// Append one row to `metrics.csv`.
+    pub fn append_metrics(&self, row: &MetricsRow) -> std::io::Result<()> {
+        let mut f = std::fs::OpenOptions::new().append(true).open(self.root.join("metrics.csv"))?;
+        f.write_all(row.csv().as_bytes())
+    }
+
+    /// Read `metrics.csv` back (for plots and resume): one `Vec<Option<f64>>` per row, in
+    /// [`METRICS_COLUMNS`] order.
+    pub fn read_metrics(path: &Path) -> std::io::Result<Vec<Vec<Option<f64>>>> {
+        let text = std::fs::read_to_string(path)?;
+        Ok(text
+            .lines()
+            .skip(1)
+            .filter(|l| !l.trim().is_empty())
+            .map(|l| l.split(',').map(|c| c.trim().parse::<f64>().ok()).collect())
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_rows_append_and_read_back() {
+        let dir = std::env::temp_dir().join(format!("tpsp-rundir-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let rd = RunDir::create(&dir, "x = 1\n", false).unwrap();
+        rd.append_metrics(&MetricsRow { version: 1, env_steps: 100, episodes: 0, ..Default::default() }).unwrap();
+        rd.append_metrics(&MetricsRow {
+            version: 2,
+            env_steps: 200,
+            episodes: 4,
+            goal_rate: 0.5,
+            ..Default::default()
+        })
+        .unwrap();
+        let rows = RunDir::read_metrics(&dir.join("metrics.csv")).unwrap();
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[0][8], None, "no episodes: the goal rate is unknown, not 0");
+        assert_eq!(rows[1][8], Some(0.5));
+        assert!(RunDir::create(&dir, "", false).is_err(), "an existing run is not overwritten");
+        assert!(RunDir::create(&dir, "", true).is_ok());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

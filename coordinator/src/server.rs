@@ -1,0 +1,38 @@
+//! Serving the coordinator: the service plus gRPC health and reflection, on a listener with
+//! TCP no-delay (STACK-NOTES: `Server::tcp_nodelay` is ignored by `serve_with_incoming`, and
+//! without no-delay every unary call takes ~40 ms on loopback).
+
+use crate::service::CoordinatorService;
+use std::net::SocketAddr;
+use tokio::net::TcpListener;
+use tonic::transport::Server;
+use tonic::transport::server::TcpIncoming;
+use tpsp_proto::v1::coordinator_server::CoordinatorServer;
+
+/// Bind `addr` (port 0 picks a free port) and return the listener and its real address.
+pub async fn bind(addr: SocketAddr) -> std::io::Result<(TcpListener, SocketAddr)> {
+    let l = TcpListener::bind(addr).await?;
+    let a = l.local_addr()?;
+    Ok((l, a))
+}
+
+/// Serve until `shutdown` resolves.
+pub async fn serve(
+    listener: TcpListener,
+    svc: CoordinatorService,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> anyhow::Result<()> {
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<CoordinatorServer<CoordinatorService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(tpsp_proto::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(CoordinatorServer::new(svc).max_decoding_message_size(8 << 20))
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await?;
+    Ok(())
+}

@@ -1,0 +1,239 @@
+//! The `tpsp.v1.Coordinator` gRPC service over [`Core`](crate::state::Core). Every request is
+//! converted and checked at the boundary; bad input gets `INVALID_ARGUMENT` naming the field.
+//! Mutating calls need `authorization: Bearer <token>` when a token is configured.
+
+use crate::state::{Core, MAX_SNAPSHOT_BYTES, Snapshot};
+use std::pin::Pin;
+use std::sync::{Arc, Mutex, MutexGuard};
+use tokio::sync::watch;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+use tpsp_proto::convert::{EpisodeReport, JoinInfo, SampleRequest};
+use tpsp_proto::v1;
+
+/// Policy chunks are sent in pieces of this size.
+pub const POLICY_CHUNK_BYTES: usize = 256 << 10;
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
+
+/// Shared service state.
+#[derive(Debug, Clone)]
+pub struct CoordinatorService {
+    core: Arc<Mutex<Core>>,
+    token: Option<String>,
+    run_id_hash: u64,
+    policy_tx: Arc<watch::Sender<v1::PolicyVersion>>,
+}
+
+/// FNV-1a of the run id: the `run_id_hash` in chunk headers.
+pub fn run_id_hash(run_id: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in run_id.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100_0000_01b3);
+    }
+    h
+}
+
+impl CoordinatorService {
+    pub fn new(core: Core) -> CoordinatorService {
+        let token = Some(core.cfg.coordinator.token.clone()).filter(|t| !t.is_empty());
+        let run_id_hash = run_id_hash(&core.run_id);
+        let (policy_tx, _) = watch::channel(v1::PolicyVersion { version: 0, env_steps: 0 });
+        CoordinatorService { core: Arc::new(Mutex::new(core)), token, run_id_hash, policy_tx: Arc::new(policy_tx) }
+    }
+
+    /// The core, for the `up` loop (progress, budget, shutdown).
+    pub fn core(&self) -> MutexGuard<'_, Core> {
+        // A panic while holding the lock would poison it; the state is still consistent
+        // (every mutation is a few plain assignments), so keep serving.
+        self.core.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn authorize<T>(&self, req: &Request<T>) -> Result<(), Status> {
+        let Some(token) = &self.token else { return Ok(()) };
+        let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        match got.and_then(|v| v.strip_prefix("Bearer ")) {
+            Some(t) if t == token => Ok(()),
+            Some(_) => Err(Status::unauthenticated("authorization: wrong bearer token")),
+            None => Err(Status::unauthenticated("authorization: this call needs `Bearer <token>`")),
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl v1::coordinator_server::Coordinator for CoordinatorService {
+    async fn join(&self, req: Request<v1::JoinRequest>) -> Result<Response<v1::JoinReply>, Status> {
+        self.authorize(&req)?;
+        let r = req.into_inner();
+        let expected = {
+            let c = self.core();
+            c.cfg.sim.obs.hash()
+        };
+        if r.obs_layout_hash != 0 && r.obs_layout_hash != expected {
+            return Err(Status::invalid_argument(format!(
+                "obs_layout_hash: {:#x} does not match the run's {expected:#x}",
+                r.obs_layout_hash
+            )));
+        }
+        let info = JoinInfo::try_from(r)?;
+        let mut c = self.core();
+        let id = c.join(info.role.into(), info.name.clone());
+        tracing::info!(worker_id = id, role = ?info.role, name = %info.name, "joined");
+        Ok(Response::new(v1::JoinReply {
+            worker_id: id,
+            run_id: c.run_id.clone(),
+            run_id_hash: self.run_id_hash,
+            lease_ms: c.cfg.coordinator.lease_ms,
+            config_toml: c.cfg.to_toml(),
+        }))
+    }
+
+    async fn heartbeat(&self, req: Request<v1::HeartbeatRequest>) -> Result<Response<v1::HeartbeatReply>, Status> {
+        self.authorize(&req)?;
+        let id = req.into_inner().worker_id;
+        let mut c = self.core();
+        if !c.heartbeat(id) {
+            return Err(Status::not_found(format!("worker_id: {id} is not a member (lease lapsed?); join again")));
+        }
+        Ok(Response::new(v1::HeartbeatReply {
+            lease_ms: c.cfg.coordinator.lease_ms,
+            stop: c.stopping,
+            latest_policy_version: c.latest_version(),
+        }))
+    }
+
+    async fn publish_policy(
+        &self,
+        req: Request<Streaming<v1::PolicyChunk>>,
+    ) -> Result<Response<v1::PublishPolicyReply>, Status> {
+        self.authorize(&req)?;
+        let mut stream = req.into_inner();
+        let first = stream.message().await?.ok_or_else(|| Status::invalid_argument("stream: no chunks"))?;
+        if first.version == 0 {
+            return Err(Status::invalid_argument("version: must be ≥ 1"));
+        }
+        if first.total_bytes == 0 || first.total_bytes > MAX_SNAPSHOT_BYTES {
+            return Err(Status::invalid_argument(format!(
+                "total_bytes: {} is not in 1..={MAX_SNAPSHOT_BYTES}",
+                first.total_bytes
+            )));
+        }
+        let (version, env_steps, total) = (first.version, first.env_steps, first.total_bytes);
+        let mut bytes = Vec::with_capacity(first.total_bytes as usize);
+        let mut chunk = Some(first);
+        while let Some(c) = chunk.take() {
+            if c.offset != bytes.len() as u64 {
+                return Err(Status::invalid_argument(format!("offset: expected {}, got {}", bytes.len(), c.offset)));
+            }
+            if bytes.len() as u64 + c.data.len() as u64 > MAX_SNAPSHOT_BYTES {
+                return Err(Status::invalid_argument("data: the snapshot outgrows total_bytes"));
+            }
+            bytes.extend_from_slice(&c.data);
+            chunk = stream.message().await?;
+        }
+        if bytes.len() as u64 != total {
+            return Err(Status::invalid_argument(format!("total_bytes: announced {total}, received {}", bytes.len())));
+        }
+        let mut c = self.core();
+        c.publish(Snapshot { version, env_steps, bytes: Arc::new(bytes) }).map_err(Status::invalid_argument)?;
+        drop(c);
+        self.policy_tx.send_replace(v1::PolicyVersion { version, env_steps });
+        tracing::info!(version, "policy published");
+        Ok(Response::new(v1::PublishPolicyReply { version }))
+    }
+
+    type FetchPolicyStream = BoxStream<v1::PolicyChunk>;
+
+    async fn fetch_policy(
+        &self,
+        req: Request<v1::FetchPolicyRequest>,
+    ) -> Result<Response<Self::FetchPolicyStream>, Status> {
+        let want = req.into_inner().version;
+        let snap = {
+            let c = self.core();
+            let v = if want == 0 { c.latest_version() } else { want };
+            c.policies.get(&v).cloned()
+        };
+        let snap = snap.ok_or_else(|| {
+            if want == 0 {
+                Status::not_found("no policy has been published yet")
+            } else {
+                Status::not_found(format!("version: {want} is not held (too old, or not yet published)"))
+            }
+        })?;
+        let total = snap.bytes.len() as u64;
+        let chunks: Vec<Result<v1::PolicyChunk, Status>> = snap
+            .bytes
+            .chunks(POLICY_CHUNK_BYTES)
+            .enumerate()
+            .map(|(i, d)| {
+                Ok(v1::PolicyChunk {
+                    version: snap.version,
+                    total_bytes: total,
+                    offset: (i * POLICY_CHUNK_BYTES) as u64,
+                    data: d.to_vec(),
+                    env_steps: snap.env_steps,
+                })
+            })
+            .collect();
+        Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
+    }
+
+    type WatchPolicyStream = BoxStream<v1::PolicyVersion>;
+
+    async fn watch_policy(
+        &self,
+        req: Request<v1::WatchPolicyRequest>,
+    ) -> Result<Response<Self::WatchPolicyStream>, Status> {
+        let after = req.into_inner().after_version;
+        let rx = self.policy_tx.subscribe();
+        let stream = tokio_stream::wrappers::WatchStream::new(rx).filter(move |v| v.version > after).map(Ok);
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn sample_scenes(
+        &self,
+        req: Request<v1::SampleScenesRequest>,
+    ) -> Result<Response<v1::SampleScenesReply>, Status> {
+        self.authorize(&req)?;
+        let r = SampleRequest::try_from(req.into_inner())?;
+        let scenes = self.core().sample(r.count).map_err(Status::internal)?;
+        Ok(Response::new(v1::SampleScenesReply { scenes }))
+    }
+
+    async fn report_episodes(
+        &self,
+        req: Request<v1::ReportEpisodesRequest>,
+    ) -> Result<Response<v1::ReportEpisodesReply>, Status> {
+        self.authorize(&req)?;
+        let r = req.into_inner();
+        let episodes = r
+            .episodes
+            .into_iter()
+            .enumerate()
+            .map(|(i, e)| {
+                EpisodeReport::try_from(e).map_err(|fe| Status::invalid_argument(format!("episodes[{i}].{fe}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut c = self.core();
+        c.report(&episodes, r.env_steps);
+        Ok(Response::new(v1::ReportEpisodesReply { accepted: episodes.len() as u64 }))
+    }
+
+    async fn get_stats(&self, _req: Request<v1::GetStatsRequest>) -> Result<Response<v1::Stats>, Status> {
+        Ok(Response::new(self.core().stats()))
+    }
+
+    type WatchStatsStream = BoxStream<v1::Stats>;
+
+    async fn watch_stats(
+        &self,
+        req: Request<v1::WatchStatsRequest>,
+    ) -> Result<Response<Self::WatchStatsStream>, Status> {
+        let interval = std::time::Duration::from_millis(req.into_inner().min_interval_ms.clamp(100, 60_000) as u64);
+        let this = self.clone();
+        let ticks = tokio_stream::wrappers::IntervalStream::new(tokio::time::interval(interval));
+        Ok(Response::new(Box::pin(ticks.map(move |_| Ok(this.core().stats())))))
+    }
+}

@@ -1,0 +1,231 @@
+//! `learner`: joins the coordinator, subscribes to the run's trajectory chunks over iceoryx2,
+//! runs PPO on each batch and publishes every new policy version. Checkpoints every N versions
+//! and at the end, and resumes from the run directory's latest checkpoint.
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use clap::Parser;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use tpsp_learner::adamw::{AdamW, AdamWConfig};
+use tpsp_learner::batcher::{Batcher, Returns};
+use tpsp_learner::ppo::{Batch, PpoConfig, update};
+use tpsp_policy::{Policy, PolicyConfig, SnapshotMeta};
+use tpsp_proto::chunk::{ChunkView, Expectation};
+use tpsp_proto::client::{CoordinatorClient, connect};
+use tpsp_proto::config::RunConfig;
+use tpsp_proto::shm::ChunkSubscriber;
+use tpsp_proto::v1;
+use tpsp_sim::rng::Rng;
+
+#[derive(Parser, Debug)]
+#[command(name = "learner", version, about = "TPSP learner: PPO on the actors' trajectory chunks")]
+struct Args {
+    /// Coordinator URL.
+    #[arg(long, default_value = "http://127.0.0.1:50061")]
+    coordinator: String,
+    #[arg(long, default_value = "learner-0")]
+    name: String,
+    /// Run directory (checkpoints go to DIR/checkpoints).
+    #[arg(long)]
+    run_dir: PathBuf,
+}
+
+fn main() -> std::process::ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false).init();
+    match run(Args::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
+fn latest_checkpoint(dir: &Path) -> Option<u64> {
+    std::fs::read_to_string(dir.join("latest")).ok()?.trim().parse().ok()
+}
+
+fn save_checkpoint(dir: &Path, policy: &Policy, opt: &AdamW, meta: &SnapshotMeta) -> Result<()> {
+    let v = meta.policy_version;
+    std::fs::write(dir.join(format!("policy-v{v}.safetensors")), policy.to_snapshot(meta)?)?;
+    candle_core::safetensors::save(&opt.state_tensors()?, dir.join(format!("optim-v{v}.safetensors")))?;
+    // Written last and renamed into place, so `latest` always names a complete checkpoint.
+    let tmp = dir.join("latest.tmp");
+    std::fs::write(&tmp, v.to_string())?;
+    std::fs::rename(&tmp, dir.join("latest"))?;
+    tracing::info!(version = v, "checkpoint written");
+    Ok(())
+}
+
+fn run(args: Args) -> Result<()> {
+    // One runtime thread drives heartbeats while the main thread trains.
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let mut client: CoordinatorClient = rt.block_on(connect(&args.coordinator, Duration::from_secs(60)))?;
+    let join = rt
+        .block_on(client.join(v1::JoinRequest {
+            role: v1::Role::Learner as i32,
+            name: args.name.clone(),
+            obs_layout_hash: 0,
+        }))
+        .context("joining the coordinator")?
+        .into_inner();
+    let cfg = RunConfig::from_layers(&[&join.config_toml], &[]).context("the coordinator's config")?;
+    let l = cfg.learner.clone();
+    let layout = cfg.sim.obs;
+    tracing::info!(worker_id = join.worker_id, run_id = %join.run_id, "joined");
+    let device = Device::Cpu;
+    let ckpt_dir = args.run_dir.join("checkpoints");
+    std::fs::create_dir_all(&ckpt_dir)?;
+
+    // Policy and optimizer: from the latest checkpoint, or fresh from the run seed.
+    let pcfg = PolicyConfig { layout, ..PolicyConfig::default() };
+    let (policy, mut version, mut env_steps) = match latest_checkpoint(&ckpt_dir) {
+        Some(v) => {
+            let bytes = std::fs::read(ckpt_dir.join(format!("policy-v{v}.safetensors")))?;
+            let (p, meta) = Policy::from_snapshot(&bytes, &layout, &device)?;
+            tracing::info!(version = v, "resuming from checkpoint");
+            (p, meta.policy_version, meta.env_steps)
+        }
+        None => (Policy::new(pcfg, cfg.run.seed, &device)?, 1, 0),
+    };
+    let named: Vec<(String, candle_core::Var)> = policy
+        .varmap()
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("the policy's variables are poisoned"))?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let mut opt = AdamW::new(named, AdamWConfig { lr: l.lr, weight_decay: l.weight_decay, ..Default::default() })?;
+    if latest_checkpoint(&ckpt_dir) == Some(version) {
+        let st = candle_core::safetensors::load(ckpt_dir.join(format!("optim-v{version}.safetensors")), &device)?;
+        opt.load_state(&st)?;
+        version += 1;
+    }
+
+    // Heartbeats on the runtime; `stop` is set when the coordinator says so.
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let (mut hb, stop, id, lease) = (client.clone(), stop.clone(), join.worker_id, join.lease_ms);
+        rt.spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
+                match hb.heartbeat(v1::HeartbeatRequest { worker_id: id }).await {
+                    Ok(r) if r.get_ref().stop => stop.store(true, Ordering::SeqCst),
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!("heartbeat: {e}"),
+                }
+            }
+        });
+    }
+    let publish = |client: &mut CoordinatorClient, policy: &Policy, version: u64, env_steps: u64| -> Result<()> {
+        let bytes = policy.to_snapshot(&SnapshotMeta { policy_version: version, env_steps })?;
+        rt.block_on(tpsp_proto::client::publish_policy(client, version, env_steps, &bytes))?;
+        Ok(())
+    };
+    publish(&mut client, &policy, version, env_steps)?;
+    tracing::info!(version, "published the initial policy");
+    if version == 1 {
+        // The untrained policy, kept for the before/after evaluation.
+        save_checkpoint(&ckpt_dir, &policy, &opt, &SnapshotMeta { policy_version: version, env_steps })?;
+    }
+
+    let mut sub = ChunkSubscriber::open(&join.run_id)?;
+    let expect = Expectation { run_id_hash: join.run_id_hash, obs_dim: layout.dim() as u32 };
+    let ppo = PpoConfig {
+        epochs: l.epochs as usize,
+        minibatch_size: l.minibatch_size as usize,
+        clip: l.clip,
+        vf_coef: l.vf_coef,
+        ent_coef: l.ent_coef,
+        max_grad_norm: l.max_grad_norm,
+    };
+    let returns = Returns { gamma: l.gamma, lambda: l.gae_lambda };
+    let mut rng = Rng::stream(cfg.run.seed, 0x1EA7);
+    let mut batch = Batch::default();
+    let mut batcher = Batcher::default();
+    let (mut dropped_bad, mut dropped_stale) = (0u64, 0u64);
+    let (mut chunk_version_min, mut chunk_version_max) = (u64::MAX, 0u64);
+    let (mut wait_s, mut update_s) = (0.0f64, 0.0f64);
+    let t_start = Instant::now();
+    while !stop.load(Ordering::SeqCst) && !sub.termination_requested() {
+        let t0 = Instant::now();
+        let got = match sub.recv_timeout(Duration::from_millis(200), |bytes| match ChunkView::parse(bytes, &expect) {
+            Ok(c) => {
+                if c.policy_version() + l.max_policy_lag < version {
+                    dropped_stale += 1;
+                } else {
+                    chunk_version_min = chunk_version_min.min(c.policy_version());
+                    chunk_version_max = chunk_version_max.max(c.policy_version());
+                    batcher.push(&c, returns, &mut batch);
+                }
+            }
+            Err(e) => {
+                dropped_bad += 1;
+                tracing::warn!("dropped a bad chunk ({} so far): {e}", dropped_bad);
+            }
+        }) {
+            Ok(g) => g,
+            // SIGTERM/SIGINT interrupt iceoryx2's wait: stop gracefully with a checkpoint.
+            Err(e) if sub.termination_requested() || e.to_string().contains("Interrupt") => {
+                tracing::info!("interrupted ({e}); stopping");
+                break;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        wait_s += t0.elapsed().as_secs_f64();
+        if got.is_none() || batch.len() < l.batch_size as usize {
+            continue;
+        }
+        env_steps += batch.len() as u64;
+        let t1 = Instant::now();
+        if !l.frozen {
+            let st = update(&policy, &mut opt, &batch, &ppo, &mut rng, &device)?;
+            tracing::info!(
+                version,
+                samples = batch.len(),
+                "losses/policy_loss" = st.policy_loss,
+                "losses/value_loss" = st.value_loss,
+                "losses/entropy" = st.entropy,
+                "losses/approx_kl" = st.approx_kl,
+                "losses/clipfrac" = st.clipfrac,
+                "losses/explained_variance" = st.explained_variance,
+                "losses/grad_norm" = st.grad_norm,
+                "ppo update"
+            );
+        }
+        let dt = t1.elapsed().as_secs_f64();
+        update_s += dt;
+        let elapsed = t_start.elapsed().as_secs_f64();
+        tracing::info!(
+            version,
+            "perf/update_samples_per_s" = batch.len() as f64 / dt.max(1e-9),
+            "perf/wait_fraction" = wait_s / elapsed.max(1e-9),
+            "perf/update_fraction" = update_s / elapsed.max(1e-9),
+            dropped_bad,
+            dropped_stale,
+            chunk_version_min,
+            chunk_version_max,
+            "batch done"
+        );
+        (chunk_version_min, chunk_version_max) = (u64::MAX, 0);
+        batch.clear();
+        version += 1;
+        publish(&mut client, &policy, version, env_steps)?;
+        if version % l.checkpoint_every.max(1) == 0 {
+            save_checkpoint(&ckpt_dir, &policy, &opt, &SnapshotMeta { policy_version: version, env_steps })?;
+        }
+    }
+    save_checkpoint(&ckpt_dir, &policy, &opt, &SnapshotMeta { policy_version: version, env_steps })?;
+    tracing::info!(version, dropped_bad, dropped_stale, "stopping");
+    if dropped_bad > 0 {
+        tracing::warn!("{dropped_bad} bad chunks were dropped during the run");
+    }
+    Ok(())
+}

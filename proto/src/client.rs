@@ -1,0 +1,114 @@
+//! Client helpers shared by the roles: connect with retries (TCP no-delay), attach the bearer
+//! token from `TPSP_TOKEN` to every call, and move policy snapshots in chunks.
+
+use crate::v1;
+use std::time::{Duration, Instant};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Request, Status};
+
+/// Adds `authorization: Bearer <TPSP_TOKEN>` when the variable is set.
+#[derive(Clone, Debug, Default)]
+pub struct Auth {
+    header: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
+}
+
+impl Auth {
+    pub fn from_env() -> Auth {
+        let header =
+            std::env::var("TPSP_TOKEN").ok().filter(|t| !t.is_empty()).and_then(|t| format!("Bearer {t}").parse().ok());
+        Auth { header }
+    }
+}
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
+        if let Some(h) = &self.header {
+            req.metadata_mut().insert("authorization", h.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// The coordinator client every role uses.
+pub type CoordinatorClient = v1::coordinator_client::CoordinatorClient<InterceptedService<Channel, Auth>>;
+
+/// A client error.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error("bad coordinator address {0:?}: {1}")]
+    Address(String, String),
+    #[error("cannot reach the coordinator at {0} within {1:?}: {2}")]
+    Unreachable(String, Duration, String),
+    #[error(transparent)]
+    Status(#[from] Status),
+    #[error("policy snapshot: {0}")]
+    Snapshot(String),
+}
+
+/// Connect to `url`, retrying until `timeout`.
+pub async fn connect(url: &str, timeout: Duration) -> Result<CoordinatorClient, ClientError> {
+    let ep = Endpoint::from_shared(url.to_string())
+        .map_err(|e| ClientError::Address(url.into(), e.to_string()))?
+        .tcp_nodelay(true)
+        .connect_timeout(Duration::from_secs(2));
+    let deadline = Instant::now() + timeout;
+    loop {
+        match ep.connect().await {
+            Ok(ch) => {
+                return Ok(v1::coordinator_client::CoordinatorClient::with_interceptor(ch, Auth::from_env())
+                    .max_decoding_message_size(8 << 20));
+            }
+            Err(e) if Instant::now() >= deadline => {
+                return Err(ClientError::Unreachable(url.into(), timeout, e.to_string()));
+            }
+            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
+    }
+}
+
+/// Snapshot pieces of this size go over the wire.
+pub const CHUNK_BYTES: usize = 256 << 10;
+
+/// Upload a snapshot as a client stream of chunks.
+pub async fn publish_policy(
+    client: &mut CoordinatorClient,
+    version: u64,
+    env_steps: u64,
+    bytes: &[u8],
+) -> Result<u64, ClientError> {
+    let total = bytes.len() as u64;
+    let chunks: Vec<v1::PolicyChunk> = bytes
+        .chunks(CHUNK_BYTES)
+        .enumerate()
+        .map(|(i, d)| v1::PolicyChunk {
+            version,
+            total_bytes: total,
+            offset: (i * CHUNK_BYTES) as u64,
+            data: d.to_vec(),
+            env_steps,
+        })
+        .collect();
+    let reply = client.publish_policy(tokio_stream::iter(chunks)).await?;
+    Ok(reply.into_inner().version)
+}
+
+/// Download snapshot `version` (0 = latest): (version, bytes).
+pub async fn fetch_policy(client: &mut CoordinatorClient, version: u64) -> Result<(u64, Vec<u8>), ClientError> {
+    let mut stream = client.fetch_policy(v1::FetchPolicyRequest { version }).await?.into_inner();
+    let mut bytes = Vec::new();
+    let mut got_version = 0;
+    let mut total = 0;
+    while let Some(c) = stream.message().await? {
+        if c.offset != bytes.len() as u64 {
+            return Err(ClientError::Snapshot(format!("chunk offset {} where {} was expected", c.offset, bytes.len())));
+        }
+        got_version = c.version;
+        total = c.total_bytes;
+        bytes.extend_from_slice(&c.data);
+    }
+    if bytes.is_empty() || bytes.len() as u64 != total {
+        return Err(ClientError::Snapshot(format!("received {} of {total} bytes", bytes.len())));
+    }
+    Ok((got_version, bytes))
+}

@@ -1,0 +1,344 @@
+//! The run configuration shared by every role (sent as TOML in `JoinReply.config_toml`).
+//!
+//! One typed struct per component, each field documented with its default and unit; parsed
+//! from TOML with `--set key=value` overrides, then validated once into a [`RunConfig`] whose
+//! problems are all reported together.
+
+use serde::{Deserialize, Serialize};
+use tpsp_sim::SimConfig;
+
+/// `[run]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunSection {
+    /// Run name; the run directory is `runs/<name>` (default "tpsp").
+    pub name: String,
+    /// Seed of every random stream (default 1).
+    pub seed: u64,
+    /// Environment steps to train for (default 3,000,000).
+    pub env_steps: u64,
+    /// Training scenes D: `dir:PATH` or `gen:FAMILY[,…]@A..B` (default `gen:*@0..10000`).
+    pub scenes: String,
+    /// Held-out evaluation scenes (default `gen:*@100000..100100`).
+    pub eval_scenes: String,
+    /// Evaluation episodes at the end of a run (default 100).
+    pub eval_episodes: u32,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        RunSection {
+            name: "tpsp".into(),
+            seed: 1,
+            env_steps: 3_000_000,
+            scenes: "gen:*@0..10000".into(),
+            eval_scenes: "gen:*@100000..100100".into(),
+            eval_episodes: 100,
+        }
+    }
+}
+
+/// `[actor]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActorSection {
+    /// Actor processes (default 2).
+    pub num_actors: u32,
+    /// Envs per actor E (default 64).
+    pub num_envs: u32,
+    /// Steps per trajectory chunk T (default 64).
+    pub chunk_steps: u32,
+    /// Sim threads per actor (default 1).
+    pub sim_threads: u32,
+    /// Scene assignments fetched per SampleScenes call (default 64).
+    pub scene_prefetch: u32,
+}
+
+impl Default for ActorSection {
+    fn default() -> Self {
+        ActorSection { num_actors: 2, num_envs: 64, chunk_steps: 64, sim_threads: 1, scene_prefetch: 64 }
+    }
+}
+
+/// `[learner]` — PPO (paper Table 5).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerSection {
+    /// Steps per PPO batch (default 16,384).
+    pub batch_size: u32,
+    /// Minibatch size (default 4,096).
+    pub minibatch_size: u32,
+    /// Epochs over each batch (default 2).
+    pub epochs: u32,
+    /// AdamW learning rate (default 3e-4).
+    pub lr: f64,
+    /// AdamW weight decay (default 0.0).
+    pub weight_decay: f64,
+    /// PPO clip ε (default 0.2).
+    pub clip: f32,
+    /// Discount γ (default 0.99).
+    pub gamma: f32,
+    /// GAE λ (default 0.95).
+    pub gae_lambda: f32,
+    /// Value-loss coefficient (default 0.5).
+    pub vf_coef: f32,
+    /// Entropy coefficient (default 0.01).
+    pub ent_coef: f32,
+    /// Global gradient-norm clip (default 0.5).
+    pub max_grad_norm: f32,
+    /// Oldest policy version accepted into a batch, as a lag behind the current (default 1).
+    pub max_policy_lag: u64,
+    /// Checkpoint every N versions (default 10).
+    pub checkpoint_every: u64,
+    /// Keep the policy frozen (no updates; versions still advance) (default false).
+    pub frozen: bool,
+    /// Learner compute threads (default 2).
+    pub threads: u32,
+}
+
+impl Default for LearnerSection {
+    fn default() -> Self {
+        LearnerSection {
+            batch_size: 16_384,
+            minibatch_size: 4_096,
+            epochs: 2,
+            lr: 3e-4,
+            weight_decay: 0.0,
+            clip: 0.2,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            vf_coef: 0.5,
+            ent_coef: 0.01,
+            max_grad_norm: 0.5,
+            max_policy_lag: 1,
+            checkpoint_every: 10,
+            frozen: false,
+            threads: 2,
+        }
+    }
+}
+
+/// `[coordinator]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CoordinatorSection {
+    /// gRPC listen address (default 127.0.0.1:50061).
+    pub addr: String,
+    /// Bearer token required on mutating calls; empty = none (default empty).
+    pub token: String,
+    /// Worker lease, ms (default 10,000).
+    pub lease_ms: u32,
+    /// Restarts allowed per child within `restart_window_s` before the run stops (default 5).
+    pub max_restarts: u32,
+    /// Window for counting restarts, s (default 120).
+    pub restart_window_s: u32,
+}
+
+impl Default for CoordinatorSection {
+    fn default() -> Self {
+        CoordinatorSection {
+            addr: "127.0.0.1:50061".into(),
+            token: String::new(),
+            lease_ms: 10_000,
+            max_restarts: 5,
+            restart_window_s: 120,
+        }
+    }
+}
+
+/// The whole run configuration.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    pub run: RunSection,
+    pub sim: SimConfig,
+    pub actor: ActorSection,
+    pub learner: LearnerSection,
+    pub coordinator: CoordinatorSection,
+}
+
+/// A bad configuration: every problem found.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config: {0}")]
+    Parse(String),
+    #[error("config: {}", .0.join("; "))]
+    Invalid(Vec<String>),
+}
+
+/// Built-in presets (ARCHITECTURE §8).
+pub const PRESETS: &[(&str, &str)] = &[
+    ("single_host", include_str!("../../configs/presets/single_host.toml")),
+    ("cluster_16gpu", include_str!("../../configs/presets/cluster_16gpu.toml")),
+];
+
+/// Set `key = value` (dotted key, TOML value; bare words are taken as strings) in a TOML table.
+fn set_key(root: &mut toml::Table, key: &str, raw: &str) -> Result<(), String> {
+    let value: toml::Value = match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.into())),
+        Err(_) => toml::Value::String(raw.into()),
+    };
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().filter(|s| !s.is_empty()).ok_or_else(|| format!("--set {key}: empty key"))?;
+    let mut t = root;
+    for p in parts {
+        t = t
+            .entry(p)
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .ok_or_else(|| format!("--set {key}: {p} is not a table"))?;
+    }
+    t.insert(last.into(), value);
+    Ok(())
+}
+
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+impl RunConfig {
+    /// Parse layered TOML texts (later ones override earlier ones), then `key=value` overrides.
+    pub fn from_layers(layers: &[&str], sets: &[String]) -> Result<RunConfig, ConfigError> {
+        let mut root = toml::Table::new();
+        for (i, text) in layers.iter().enumerate() {
+            let t: toml::Table = text.parse().map_err(|e| ConfigError::Parse(format!("layer {i}: {e}")))?;
+            // A `preset = "name"` key pulls a built-in preset in under this layer.
+            if let Some(toml::Value::String(p)) = t.get("preset") {
+                let (_, preset) = PRESETS.iter().find(|(n, _)| n == p).ok_or_else(|| {
+                    ConfigError::Parse(format!("unknown preset {p:?} (known: single_host, cluster_16gpu)"))
+                })?;
+                let pt: toml::Table = preset.parse().map_err(|e| ConfigError::Parse(format!("preset {p}: {e}")))?;
+                merge(&mut root, pt);
+            }
+            let mut t = t;
+            t.remove("preset");
+            merge(&mut root, t);
+        }
+        for s in sets {
+            let (k, v) =
+                s.split_once('=').ok_or_else(|| ConfigError::Parse(format!("--set {s:?}: expected key=value")))?;
+            set_key(&mut root, k.trim(), v.trim()).map_err(ConfigError::Parse)?;
+        }
+        let cfg: RunConfig = root.try_into().map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The resolved config as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Check every field; report all problems together.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let mut e = Vec::new();
+        if let Err(s) = self.sim.validate() {
+            e.extend(s.0);
+        }
+        if self.run.name.is_empty() || self.run.name.contains('/') {
+            e.push(format!("run.name must be a non-empty name without '/', got {:?}", self.run.name));
+        }
+        if self.run.env_steps == 0 {
+            e.push("run.env_steps must be ≥ 1".into());
+        }
+        for (k, v) in [("run.scenes", &self.run.scenes), ("run.eval_scenes", &self.run.eval_scenes)] {
+            if let Err(err) = v.parse::<tpsp_sim::source::SourceSpec>() {
+                e.push(format!("{k}: {err}"));
+            }
+        }
+        let a = &self.actor;
+        if a.num_actors == 0 || a.num_actors > 256 {
+            e.push(format!("actor.num_actors must be in 1..=256, got {}", a.num_actors));
+        }
+        if a.num_envs == 0 || a.num_envs > 4096 {
+            e.push(format!("actor.num_envs must be in 1..=4096, got {}", a.num_envs));
+        }
+        if a.chunk_steps == 0 || a.chunk_steps > 1024 {
+            e.push(format!("actor.chunk_steps must be in 1..=1024, got {}", a.chunk_steps));
+        }
+        if a.sim_threads == 0 || a.scene_prefetch == 0 {
+            e.push("actor.sim_threads and actor.scene_prefetch must be ≥ 1".into());
+        }
+        let l = &self.learner;
+        if l.minibatch_size == 0 || l.batch_size < l.minibatch_size {
+            e.push(format!(
+                "learner.batch_size ({}) must be ≥ learner.minibatch_size ({}) ≥ 1",
+                l.batch_size, l.minibatch_size
+            ));
+        }
+        if l.epochs == 0 {
+            e.push("learner.epochs must be ≥ 1".into());
+        }
+        if !(l.lr > 0.0 && l.lr.is_finite()) {
+            e.push(format!("learner.lr must be positive, got {}", l.lr));
+        }
+        for (k, v) in [("learner.clip", l.clip), ("learner.gamma", l.gamma), ("learner.gae_lambda", l.gae_lambda)] {
+            if !(v > 0.0 && v <= 1.0) {
+                e.push(format!("{k} must be in (0, 1], got {v}"));
+            }
+        }
+        for (k, v) in [
+            ("learner.vf_coef", l.vf_coef),
+            ("learner.ent_coef", l.ent_coef),
+            ("learner.max_grad_norm", l.max_grad_norm),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                e.push(format!("{k} must be ≥ 0, got {v}"));
+            }
+        }
+        if l.threads == 0 {
+            e.push("learner.threads must be ≥ 1".into());
+        }
+        if self.coordinator.addr.parse::<std::net::SocketAddr>().is_err() {
+            e.push(format!("coordinator.addr must be host:port, got {:?}", self.coordinator.addr));
+        }
+        if self.coordinator.lease_ms < 500 {
+            e.push(format!("coordinator.lease_ms must be ≥ 500, got {}", self.coordinator.lease_ms));
+        }
+        if e.is_empty() { Ok(()) } else { Err(ConfigError::Invalid(e)) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate_and_round_trip() {
+        let c = RunConfig::default();
+        c.validate().unwrap();
+        let back = RunConfig::from_layers(&[&c.to_toml()], &[]).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn presets_and_sets_layer() {
+        let c =
+            RunConfig::from_layers(&["preset = \"cluster_16gpu\""], &["learner.lr=1e-3".into(), "run.name=abc".into()])
+                .unwrap();
+        assert_eq!(c.learner.batch_size, 204_800);
+        assert_eq!(c.learner.lr, 1e-3);
+        assert_eq!(c.run.name, "abc");
+    }
+
+    #[test]
+    fn every_problem_is_reported() {
+        let e = RunConfig::from_layers(
+            &[""],
+            &["actor.num_envs=0".into(), "learner.gamma=2".into(), "run.scenes=bogus".into()],
+        )
+        .unwrap_err()
+        .to_string();
+        for k in ["actor.num_envs", "learner.gamma", "run.scenes"] {
+            assert!(e.contains(k), "{e}");
+        }
+        assert!(RunConfig::from_layers(&["[learner]\nbogus = 1"], &[]).is_err());
+    }
+}

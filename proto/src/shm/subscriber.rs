@@ -1,0 +1,183 @@
+//! [`ChunkSubscriber`]: the learner's end. Receives chunk bytes zero-copy and answers publishers' handshakes.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+
+use super::{
+    DATA_EVENT, EventService, MAX_TOKEN, MAX_WAIT_SLICE, RunNames, ShmConfig, ShmError, ShmService, TrajectoryService,
+    create_node, ice, open_event_service, open_trajectory_service,
+};
+
+/// A received sample, borrowed from shared memory until dropped (a subscriber holds at most 2 at once; drop each
+/// after parsing or copying it).
+pub struct ReceivedChunk {
+    sample: Sample<ShmService, [u8], ()>,
+}
+
+impl ReceivedChunk {
+    /// The chunk bytes as published; the start is 64-byte aligned. Untrusted: parse them with
+    /// [`ChunkView::parse`](crate::chunk::ChunkView::parse).
+    pub fn bytes(&self) -> &[u8] {
+        self.sample.payload()
+    }
+}
+
+impl std::ops::Deref for ReceivedChunk {
+    type Target = [u8];
+
+    fn deref(&self) -> &[u8] {
+        self.bytes()
+    }
+}
+
+impl std::fmt::Debug for ReceivedChunk {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReceivedChunk").field("len", &self.bytes().len()).finish_non_exhaustive()
+    }
+}
+
+/// Receives the chunks of every actor of a run. Fields drop in order: ports, services, node.
+pub struct ChunkSubscriber {
+    subscriber: Subscriber<ShmService, [u8], ()>,
+    from_actors: Listener<ShmService>,
+    to_actors: Notifier<ShmService>,
+    trajectories: TrajectoryService,
+    _to_learner_service: EventService,
+    _to_actors_service: EventService,
+    node: Node<ShmService>,
+    run_id: String,
+    /// `pending_hellos[token]`: a hello with that token arrived and is not yet answered.
+    pending_hellos: Vec<bool>,
+    has_pending_hellos: bool,
+}
+
+impl std::fmt::Debug for ChunkSubscriber {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ChunkSubscriber").field("run_id", &self.run_id).finish_non_exhaustive()
+    }
+}
+
+impl ChunkSubscriber {
+    /// Opens (or creates) the run's services with [`ShmConfig::default`] and a subscriber. Publishers that are
+    /// already waiting are connected on the first receive call.
+    pub fn open(run_id: &str) -> Result<Self, ShmError> {
+        Self::open_with(run_id, &ShmConfig::default())
+    }
+
+    /// [`open`](Self::open) with explicit sizing and timeouts.
+    pub fn open_with(run_id: &str, cfg: &ShmConfig) -> Result<Self, ShmError> {
+        let names = RunNames::new(run_id)?;
+        let node = create_node("tpsp-learner")?;
+        let to_actors_service = open_event_service(&node, &names.to_actors, cfg)?;
+        let to_learner_service = open_event_service(&node, &names.to_learner, cfg)?;
+        let from_actors = to_learner_service.listener_builder().create().map_err(ice("create listener"))?;
+        let to_actors = to_actors_service.notifier_builder().create().map_err(ice("create notifier"))?;
+        let trajectories = open_trajectory_service(&node, &names, cfg)?;
+        let subscriber = trajectories
+            .subscriber_builder()
+            .buffer_size(cfg.buffer_chunks.max(1))
+            .create()
+            .map_err(ice("create subscriber"))?;
+        Ok(Self {
+            subscriber,
+            from_actors,
+            to_actors,
+            trajectories,
+            _to_learner_service: to_learner_service,
+            _to_actors_service: to_actors_service,
+            node,
+            run_id: run_id.to_owned(),
+            pending_hellos: vec![false; MAX_TOKEN + 1],
+            has_pending_hellos: false,
+        })
+    }
+
+    /// Non-blocking: answers pending handshakes, then lends the next buffered chunk's bytes to `f` and returns
+    /// its result (`Ok(None)` when nothing is buffered). The sample goes back to the publisher when `f` returns.
+    pub fn try_recv<R>(&mut self, f: impl FnOnce(&[u8]) -> R) -> Result<Option<R>, ShmError> {
+        Ok(self.try_recv_chunk()?.map(|chunk| f(chunk.bytes())))
+    }
+
+    /// Like [`try_recv`](Self::try_recv), but sleeps on the run's event service until a chunk arrives or `timeout`
+    /// passes (`Ok(None)`). Returns [`ShmError::Terminated`] once SIGINT/SIGTERM was received.
+    pub fn recv_timeout<R>(&mut self, timeout: Duration, f: impl FnOnce(&[u8]) -> R) -> Result<Option<R>, ShmError> {
+        Ok(self.recv_chunk_timeout(timeout)?.map(|chunk| f(chunk.bytes())))
+    }
+
+    /// [`try_recv`](Self::try_recv) that returns the sample itself, to hold it past the call.
+    pub fn try_recv_chunk(&mut self) -> Result<Option<ReceivedChunk>, ShmError> {
+        let (pending, has_pending) = (&mut self.pending_hellos, &mut self.has_pending_hellos);
+        self.from_actors.try_wait(|event| note_event(pending, has_pending, event)).map_err(ice("try_wait"))?;
+        self.answer_hellos()?;
+        let sample = self.subscriber.receive().map_err(ice("receive"))?;
+        Ok(sample.map(|sample| ReceivedChunk { sample }))
+    }
+
+    /// [`recv_timeout`](Self::recv_timeout) that returns the sample itself, to hold it past the call.
+    pub fn recv_chunk_timeout(&mut self, timeout: Duration) -> Result<Option<ReceivedChunk>, ShmError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(chunk) = self.try_recv_chunk()? {
+                return Ok(Some(chunk));
+            }
+            if self.termination_requested() {
+                return Err(ShmError::Terminated);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            let (pending, has_pending) = (&mut self.pending_hellos, &mut self.has_pending_hellos);
+            self.from_actors
+                .timed_wait(|event| note_event(pending, has_pending, event), MAX_WAIT_SLICE.min(deadline - now))
+                .map_err(ice("timed_wait"))?;
+        }
+    }
+
+    /// Publishers currently registered with the run's trajectory service.
+    pub fn number_of_publishers(&self) -> usize {
+        self.trajectories.dynamic_config().number_of_publishers()
+    }
+
+    /// True once SIGINT/SIGTERM was received.
+    pub fn termination_requested(&self) -> bool {
+        super::termination_requested(&self.node)
+    }
+
+    /// Connects to every publisher that said hello, then acknowledges each of them.
+    fn answer_hellos(&mut self) -> Result<(), ShmError> {
+        if !self.has_pending_hellos {
+            return Ok(());
+        }
+        self.has_pending_hellos = false;
+        // A hello is sent only after its publisher port exists, so the service lists it now; if it lists none, the
+        // ports that said hello are gone again and there is nobody to acknowledge.
+        let has_publishers = self.number_of_publishers() > 0;
+        if has_publishers {
+            self.subscriber.update_connections().map_err(ice("update_connections"))?;
+        }
+        for (token, is_pending) in self.pending_hellos.iter_mut().enumerate() {
+            if std::mem::take(is_pending) && has_publishers {
+                self.to_actors.notify_with_custom_event_id(EventId::new(token)).map_err(ice("notify ready"))?;
+            }
+        }
+        tracing::debug!(run_id = %self.run_id, "answered trajectory publishers' hellos");
+        Ok(())
+    }
+}
+
+fn note_event(pending: &mut [bool], has_pending: &mut bool, event: EventActivation) {
+    let token = event.id.as_value();
+    if token != DATA_EVENT
+        && let Some(slot) = pending.get_mut(token)
+    {
+        *slot = true;
+        *has_pending = true;
+    }
+}

@@ -1,0 +1,128 @@
+//! `coordinator up` on the real binaries, with a small budget: versions advance, chunks carry
+//! advancing policy versions, `metrics.csv` and the eval JSON are written, and an actor killed
+//! with SIGKILL mid-run is restarted while the run completes.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use tpsp_tests::{bin_dir, temp_dir};
+
+#[test]
+fn up_trains_publishes_and_survives_a_killed_actor() {
+    let bins = bin_dir();
+    let run_dir = temp_dir("up").join("run");
+    let mut child = Command::new(bins.join("coordinator"))
+        .args(["up", "--addr", "127.0.0.1:0", "--env-steps", "60000", "--run-dir"])
+        .arg(&run_dir)
+        .args([
+            "--set",
+            "run.name=it",
+            "--set",
+            "run.scenes=gen:*@0..40",
+            "--set",
+            "run.eval_scenes=gen:*@5000..5008",
+            "--set",
+            "run.eval_episodes=8",
+            "--set",
+            "actor.num_envs=16",
+            "--set",
+            "actor.chunk_steps=32",
+            "--set",
+            "actor.scene_prefetch=16",
+            "--set",
+            "learner.batch_size=1024",
+            "--set",
+            "learner.minibatch_size=512",
+            "--set",
+            "learner.checkpoint_every=2",
+            "--set",
+            "coordinator.restart_window_s=600",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("coordinator starts");
+    // Collect stderr lines on a thread.
+    let (tx, rx) = mpsc::channel::<String>();
+    let stderr = child.stderr.take().expect("piped stderr");
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            for part in line.split('\r') {
+                let _ = tx.send(part.to_string());
+            }
+        }
+    });
+    let stdout = child.stdout.take().expect("piped stdout");
+    let out_thread = std::thread::spawn(move || std::io::read_to_string(stdout).unwrap_or_default());
+
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let mut log = Vec::new();
+    let mut actor_pid: Option<u32> = None;
+    let mut killed = false;
+    loop {
+        while let Ok(l) = rx.try_recv() {
+            if let Some(rest) = l.strip_prefix("coordinator: started actor-0 (pid ") {
+                actor_pid = rest.trim_end_matches(')').parse().ok();
+            }
+            log.push(l);
+        }
+        let rows = std::fs::read_to_string(run_dir.join("metrics.csv"))
+            .map(|s| s.lines().count().saturating_sub(1))
+            .unwrap_or(0);
+        if !killed && rows >= 2 {
+            let pid = actor_pid.expect("the coordinator names actor-0's pid");
+            let st = Command::new("kill").args(["-9", &pid.to_string()]).status().expect("kill runs");
+            assert!(st.success(), "kill -9 {pid}");
+            killed = true;
+        }
+        if let Ok(Some(status)) = child.try_wait() {
+            while let Ok(l) = rx.recv_timeout(Duration::from_millis(200)) {
+                log.push(l);
+            }
+            let text = log.join("\n");
+            assert!(status.success(), "coordinator failed ({status}):\n{text}");
+            break;
+        }
+        assert!(Instant::now() < deadline, "the run did not finish in time:\n{}", log.join("\n"));
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let text = log.join("\n");
+    let stdout = out_thread.join().unwrap_or_default();
+    assert!(killed, "the run ended before an actor could be killed:\n{text}");
+    assert!(text.contains("coordinator: actor-0 exited"), "the kill was not noticed:\n{text}");
+    assert!(text.contains("coordinator: restarted actor-0"), "actor-0 was not restarted:\n{text}");
+    assert!(text.contains("coordinator: finished"), "{text}");
+
+    // At least 3 published versions, one metrics row each, versions increasing.
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.csv")).expect("metrics.csv");
+    let versions: Vec<u64> = metrics.lines().skip(1).filter_map(|l| l.split(',').next()?.parse().ok()).collect();
+    assert!(versions.len() >= 3, "metrics.csv:\n{metrics}");
+    assert!(versions.windows(2).all(|w| w[1] > w[0]), "versions must increase:\n{metrics}");
+
+    // The learner saw chunks collected under advancing policy versions.
+    let learner_log = std::fs::read_to_string(run_dir.join("logs/learner-0.log")).expect("learner log");
+    let chunk_versions: Vec<u64> = learner_log
+        .lines()
+        .filter_map(|l| l.split("chunk_version_max=").nth(1)?.split_whitespace().next()?.parse().ok())
+        .collect();
+    assert!(
+        chunk_versions.len() >= 3 && chunk_versions.iter().max() > chunk_versions.iter().min(),
+        "chunk versions: {chunk_versions:?}"
+    );
+
+    // The evaluation of the initial and the final policy.
+    for label in ["initial", "final"] {
+        let p = run_dir.join("eval").join(format!("{label}.json"));
+        let j: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
+                .expect("eval JSON");
+        assert_eq!(j["episodes"], 8, "{j}");
+        for k in ["nc", "dac", "ttc", "ep", "goal", "collision", "off_road"] {
+            let v = j[k].as_f64().unwrap_or(-1.0);
+            assert!((0.0..=100.0).contains(&v), "{k} = {v}");
+        }
+    }
+    assert!(stdout.contains("evaluation of policy"), "{stdout}");
+    assert!(run_dir.join("plots/return.png").exists() || run_dir.join("plots/sps.png").exists());
+}
