@@ -192,6 +192,13 @@ async fn up(
         None
     } else {
         let coord = format!("http://{bound}");
+        // candle's element-wise thread pool competes with ours on small machines, and glibc's
+        // mmap threshold makes every fresh tensor buffer page-fault (policy/ measurements).
+        let env: Vec<(String, String)> = [("CANDLE_NUM_THREADS", "1"), ("MALLOC_MMAP_THRESHOLD_", "33554432"), ("MALLOC_TRIM_THRESHOLD_", "4294967295")]
+            .iter()
+            .filter(|(k, _)| std::env::var_os(k).is_none())
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
         let mut specs = vec![ChildSpec {
             role: "learner".into(),
             id: 0,
@@ -204,6 +211,7 @@ async fn up(
                 "--run-dir".into(),
                 root.display().to_string(),
             ],
+            env: env.clone(),
             log: rundir.log_path("learner", 0),
         }];
         for i in 0..cfg.actor.num_actors {
@@ -220,6 +228,7 @@ async fn up(
                     "--id".into(),
                     i.to_string(),
                 ],
+                env: env.clone(),
                 log: rundir.log_path("actor", i),
             });
         }

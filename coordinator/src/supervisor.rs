@@ -14,6 +14,8 @@ pub struct ChildSpec {
     pub id: u32,
     pub program: PathBuf,
     pub args: Vec<String>,
+    /// Extra environment variables.
+    pub env: Vec<(String, String)>,
     pub log: PathBuf,
 }
 
