@@ -194,11 +194,15 @@ async fn up(
         let coord = format!("http://{bound}");
         // candle's element-wise thread pool competes with ours on small machines, and glibc's
         // mmap threshold makes every fresh tensor buffer page-fault (policy/ measurements).
-        let env: Vec<(String, String)> = [("CANDLE_NUM_THREADS", "1"), ("MALLOC_MMAP_THRESHOLD_", "33554432"), ("MALLOC_TRIM_THRESHOLD_", "4294967295")]
-            .iter()
-            .filter(|(k, _)| std::env::var_os(k).is_none())
-            .map(|(k, v)| (k.to_string(), v.to_string()))
-            .collect();
+        let env: Vec<(String, String)> = [
+            ("CANDLE_NUM_THREADS", "1"),
+            ("MALLOC_MMAP_THRESHOLD_", "33554432"),
+            ("MALLOC_TRIM_THRESHOLD_", "4294967295"),
+        ]
+        .iter()
+        .filter(|(k, _)| std::env::var_os(k).is_none())
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
         let mut specs = vec![ChildSpec {
             role: "learner".into(),
             id: 0,
