@@ -337,20 +337,9 @@ impl World {
             self.vy[j] = s.speed * sn;
         }
         // 2. Logged objects on their warped clocks.
-        for j in 0..o.num_objects {
+        for j in 0..self.scene.objects.num_objects {
             if self.agent_of[j] == NOT_AGENT {
-                match replay(o, j, k, self.clock_dv[j], self.clock_shift_steps[j]) {
-                    Some(s) => {
-                        self.x[j] = s.x;
-                        self.y[j] = s.y;
-                        self.heading[j] = s.heading;
-                        self.vx[j] = s.vx;
-                        self.vy[j] = s.vy;
-                        self.speed[j] = (s.vx * s.vx + s.vy * s.vy).sqrt();
-                        self.present[j] = true;
-                    }
-                    None => self.present[j] = false,
-                }
+                self.place_log_object(j, k);
             }
         }
         self.step_idx = k;
