@@ -222,6 +222,7 @@ mod tests {
             id,
             program: "/bin/sh".into(),
             args: vec!["-c".into(), script.into()],
+            env: Vec::new(),
             log: log.to_path_buf(),
         }
     }

@@ -65,7 +65,7 @@ pub const MAX_RUN_ID_BYTES: usize = 64;
 /// an existing service requires at least these capacities).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ShmConfig {
-    /// Chunks a subscriber buffers before publishers block. Default 8.
+    /// Chunks a subscriber buffers before publishers block. Default 3: a small queue keeps chunks close to the current policy version (fewer dropped as stale) and bounds shared memory.
     pub buffer_chunks: usize,
     /// Most publishers (actors) per run. Default 16.
     pub max_publishers: usize,
@@ -83,7 +83,7 @@ pub struct ShmConfig {
 impl Default for ShmConfig {
     fn default() -> Self {
         Self {
-            buffer_chunks: 8,
+            buffer_chunks: 3,
             max_publishers: 16,
             max_subscribers: 1,
             send_timeout: Duration::from_secs(30),
