@@ -21,21 +21,7 @@ impl Policy {
         logp: &mut [f32],
         value: &mut [f32],
     ) -> Result<()> {
-        self.check_buffers(batch, actions, logp, value)?;
-        let out = self.forward_detached(&self.obs_tensor(obs, batch)?)?;
-        with_f32(&out.logits, |logits| {
-            with_f32(&out.value, |v| {
-                let mut scratch = [0f32; NUM_ACTIONS];
-                for (row_idx, row) in logits.chunks_exact(NUM_ACTIONS).enumerate() {
-                    let (a, lp) = sample_row(row, rng.f32(), &mut scratch);
-                    actions[row_idx] = a as u16;
-                    logp[row_idx] = lp;
-                }
-                value.copy_from_slice(v);
-                Ok(())
-            })
-        })?;
-        Ok(())
+        self.act_with(obs, batch, actions, logp, value, |row, scratch| sample_row(row, rng.f32(), scratch))
     }
 
     /// Like [`Policy::act`] with the most probable action (first on ties); uses no randomness.
@@ -47,13 +33,26 @@ impl Policy {
         logp: &mut [f32],
         value: &mut [f32],
     ) -> Result<()> {
+        self.act_with(obs, batch, actions, logp, value, greedy_row)
+    }
+
+    /// One forward pass, then `pick(logits_row, scratch) -> (action, log π)` per row in order.
+    fn act_with(
+        &self,
+        obs: &[f32],
+        batch: usize,
+        actions: &mut [u16],
+        logp: &mut [f32],
+        value: &mut [f32],
+        mut pick: impl FnMut(&[f32], &mut [f32]) -> (usize, f32),
+    ) -> Result<()> {
         self.check_buffers(batch, actions, logp, value)?;
         let out = self.forward_detached(&self.obs_tensor(obs, batch)?)?;
         with_f32(&out.logits, |logits| {
             with_f32(&out.value, |v| {
                 let mut scratch = [0f32; NUM_ACTIONS];
                 for (row_idx, row) in logits.chunks_exact(NUM_ACTIONS).enumerate() {
-                    let (a, lp) = greedy_row(row, &mut scratch);
+                    let (a, lp) = pick(row, &mut scratch);
                     actions[row_idx] = a as u16;
                     logp[row_idx] = lp;
                 }

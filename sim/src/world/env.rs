@@ -127,9 +127,9 @@ impl World {
         Obb::new(self.x[j], self.y[j], self.heading[j], o.length[j] * s, o.width[j] * s)
     }
 
-    /// Reserve room for scenes of up to `num_objects` objects, so later resets never allocate.
-    pub fn reserve(&mut self, num_objects: usize) {
-        for v in [
+    /// The per-object f32 columns, for sizing them together.
+    fn f32_columns(&mut self) -> [&mut Vec<f32>; 8] {
+        [
             &mut self.x,
             &mut self.y,
             &mut self.heading,
@@ -138,7 +138,12 @@ impl World {
             &mut self.speed,
             &mut self.clock_dv,
             &mut self.clock_shift_steps,
-        ] {
+        ]
+    }
+
+    /// Reserve room for scenes of up to `num_objects` objects, so later resets never allocate.
+    pub fn reserve(&mut self, num_objects: usize) {
+        for v in self.f32_columns() {
             v.reserve(num_objects.saturating_sub(v.len()));
         }
         for v in [&mut self.present, &mut self.ego_ignore, &mut self.expert, &mut self.done] {
@@ -158,16 +163,7 @@ impl World {
         let scene = Arc::clone(&self.scene);
         let o = &scene.objects;
         let n = o.num_objects;
-        for v in [
-            &mut self.x,
-            &mut self.y,
-            &mut self.heading,
-            &mut self.vx,
-            &mut self.vy,
-            &mut self.speed,
-            &mut self.clock_dv,
-            &mut self.clock_shift_steps,
-        ] {
+        for v in self.f32_columns() {
             v.clear();
             v.resize(n, 0.0);
         }
