@@ -26,5 +26,5 @@ pub mod vec_env;
 pub mod world;
 
 pub use config::{Control, ObsLayout, SimConfig};
-pub use perturb::{EpisodeInit, Perturbation};
+pub use perturb::{EpisodeInit, Perturbation, ZMax};
 pub use scene::Scene;

@@ -159,6 +159,98 @@ impl Perturbation {
     }
 }
 
+/// Per-dimension bounds z_max of a perturbation (ARCHITECTURE §3; ours, configurable).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZMax {
+    /// |δv_i|, relative speed scale (default 0.5).
+    pub obj_dv: f32,
+    /// |δt_i|, spawn shift in s (default 2.0).
+    pub obj_dt_s: f32,
+    /// |δs|, ego longitudinal offset in m (default 4.0).
+    pub ego_ds_m: f32,
+    /// |δd|, ego lateral offset in m (default 1.0).
+    pub ego_dd_m: f32,
+    /// |δψ|, ego heading offset in rad (default 0.15).
+    pub ego_dpsi_rad: f32,
+    /// |δv|, ego speed offset in m/s (default 3.0).
+    pub ego_dv_mps: f32,
+}
+
+impl Default for ZMax {
+    fn default() -> Self {
+        ZMax { obj_dv: 0.5, obj_dt_s: 2.0, ego_ds_m: 4.0, ego_dd_m: 1.0, ego_dpsi_rad: 0.15, ego_dv_mps: 3.0 }
+    }
+}
+
+impl ZMax {
+    /// Check every bound: each must be finite and ≥ 0, and the speed scale below 1 so that no
+    /// clock runs backwards.
+    pub fn validate(&self) -> Result<(), String> {
+        let mut errs = Vec::new();
+        for (k, v) in [
+            ("obj_dv", self.obj_dv),
+            ("obj_dt_s", self.obj_dt_s),
+            ("ego_ds_m", self.ego_ds_m),
+            ("ego_dd_m", self.ego_dd_m),
+            ("ego_dpsi_rad", self.ego_dpsi_rad),
+            ("ego_dv_mps", self.ego_dv_mps),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                errs.push(format!("z_max.{k} must be finite and >= 0, got {v}"));
+            }
+        }
+        if self.obj_dv >= 1.0 {
+            errs.push(format!("z_max.obj_dv must be < 1 (a clock may not stop), got {}", self.obj_dv));
+        }
+        if errs.is_empty() { Ok(()) } else { Err(errs.join("; ")) }
+    }
+
+    /// The six bounds in z's vector order: δv_i, δt_i, then δs, δd, δψ, δv.
+    pub fn as_array(&self) -> [f32; 6] {
+        [self.obj_dv, self.obj_dt_s, self.ego_ds_m, self.ego_dd_m, self.ego_dpsi_rad, self.ego_dv_mps]
+    }
+}
+
+impl Perturbation {
+    /// Is every component within `zmax` (with a relative slack of 1e-5 for rounding)?
+    pub fn within(&self, zmax: &ZMax) -> bool {
+        let ok = |v: f32, m: f32| v.abs() <= m * (1.0 + 1e-5);
+        self.objects().iter().all(|o| ok(o.dv, zmax.obj_dv) && ok(o.dt_s, zmax.obj_dt_s))
+            && ok(self.ego.ds_m, zmax.ego_ds_m)
+            && ok(self.ego.dd_m, zmax.ego_dd_m)
+            && ok(self.ego.dpsi_rad, zmax.ego_dpsi_rad)
+            && ok(self.ego.dv_mps, zmax.ego_dv_mps)
+    }
+
+    /// Compose a stored perturbation (`self`, from buffer B) with a new one (ARCHITECTURE §7):
+    /// components are added and clipped to `zmax`. An object selected by both gets the sum; the
+    /// union keeps the stored objects first, then the new ones, up to K.
+    pub fn compose(&self, new: &Perturbation, zmax: &ZMax) -> Perturbation {
+        let clip = |v: f32, m: f32| v.clamp(-m, m);
+        let mut out = Perturbation::ZERO;
+        let mut n = 0usize;
+        for o in self.objects().iter().chain(new.objects()) {
+            if let Some(q) = out.selected[..n].iter_mut().find(|q| q.obj == o.obj) {
+                q.dv = clip(q.dv + o.dv, zmax.obj_dv);
+                q.dt_s = clip(q.dt_s + o.dt_s, zmax.obj_dt_s);
+            } else if n < MAX_SELECTED {
+                out.selected[n] =
+                    ObjectPerturbation { obj: o.obj, dv: clip(o.dv, zmax.obj_dv), dt_s: clip(o.dt_s, zmax.obj_dt_s) };
+                n += 1;
+            }
+        }
+        out.num_selected = n as u8;
+        out.ego = EgoPerturbation {
+            ds_m: clip(self.ego.ds_m + new.ego.ds_m, zmax.ego_ds_m),
+            dd_m: clip(self.ego.dd_m + new.ego.dd_m, zmax.ego_dd_m),
+            dpsi_rad: clip(self.ego.dpsi_rad + new.ego.dpsi_rad, zmax.ego_dpsi_rad),
+            dv_mps: clip(self.ego.dv_mps + new.ego.dv_mps, zmax.ego_dv_mps),
+        };
+        out
+    }
+}
+
 /// What happened to the ego part of z.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct EgoAdjustment {
@@ -363,5 +455,37 @@ mod tests {
         assert_eq!(ok.ego.ds_m, 1.0);
         let back: Perturbation = serde_json::from_str(&serde_json::to_string(&ok).unwrap()).unwrap();
         assert_eq!(back, ok);
+    }
+
+    #[test]
+    fn compose_adds_and_clips() {
+        let zmax = ZMax::default();
+        let a = Perturbation::new(
+            &[ObjectPerturbation { obj: 1, dv: 0.3, dt_s: 1.5 }, ObjectPerturbation { obj: 2, dv: -0.1, dt_s: 0.0 }],
+            EgoPerturbation { ds_m: 3.0, dd_m: 0.5, dpsi_rad: -0.1, dv_mps: 0.0 },
+        )
+        .unwrap();
+        let b = Perturbation::new(
+            &[ObjectPerturbation { obj: 3, dv: 0.2, dt_s: -0.5 }, ObjectPerturbation { obj: 1, dv: 0.3, dt_s: 1.0 }],
+            EgoPerturbation { ds_m: 2.0, dd_m: -0.25, dpsi_rad: -0.1, dv_mps: 1.0 },
+        )
+        .unwrap();
+        let c = a.compose(&b, &zmax);
+        let objs: Vec<_> = c.objects().iter().map(|o| (o.obj, o.dv, o.dt_s)).collect();
+        assert_eq!(objs, vec![(1, 0.5, 2.0), (2, -0.1, 0.0), (3, 0.2, -0.5)]);
+        assert_eq!(c.ego, EgoPerturbation { ds_m: 4.0, dd_m: 0.25, dpsi_rad: -0.15, dv_mps: 1.0 });
+        assert!(c.within(&zmax));
+        assert_eq!(Perturbation::ZERO.compose(&b, &zmax), b);
+        // The union is capped at K, stored objects first.
+        let many = |base: u32| {
+            let v: Vec<_> =
+                (0..MAX_SELECTED as u32).map(|i| ObjectPerturbation { obj: base + i, dv: 0.1, dt_s: 0.0 }).collect();
+            Perturbation::new(&v, EgoPerturbation::default()).unwrap()
+        };
+        let c = many(0).compose(&many(100), &zmax);
+        assert_eq!(c.objects().len(), MAX_SELECTED);
+        assert!(c.objects().iter().all(|o| o.obj < 100));
+        assert!(ZMax::default().validate().is_ok());
+        assert!(ZMax { obj_dv: 1.0, ego_dd_m: -1.0, ..ZMax::default() }.validate().is_err());
     }
 }
