@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use protox::prost::Message as _;
 
 const PROTO_ROOT: &str = "proto";
-const PROTO_FILES: &[&str] = &["proto/tpsp/v1/coordinator.proto"];
+const PROTO_FILES: &[&str] = &["proto/tpsp/v1/coordinator.proto", "proto/tpsp/v1/perturber.proto"];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("cargo:rerun-if-changed={PROTO_ROOT}");

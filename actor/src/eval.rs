@@ -82,7 +82,7 @@ pub fn evaluate(
         let k = next.min(episodes - 1);
         next += 1;
         running[e] = k;
-        EpisodeStart { init: starts[k].1.clone(), seed: k as u64 }
+        EpisodeStart::new(starts[k].1.clone(), k as u64)
     };
     let mut venv = VecEnv::new(SimConfig { control: tpsp_sim::Control::Sdc, ..sim }, num_envs, 1, threads, |e| {
         start_next(e, &mut running)

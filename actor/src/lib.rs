@@ -5,3 +5,4 @@
 
 pub mod collect;
 pub mod eval;
+pub mod perturb;

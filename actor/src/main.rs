@@ -6,10 +6,10 @@ use anyhow::{Context, Result};
 use candle_core::Device;
 use clap::Parser;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
-use tpsp_actor::collect::{CollectTimes, Collector};
+use tpsp_actor::collect::{CollectTimes, Collector, PairPlan, Planned};
 use tpsp_policy::Policy;
 use tpsp_proto::chunk::{ChunkLayout, ChunkMeta, ChunkWriter};
 use tpsp_proto::client::{CoordinatorClient, connect, fetch_policy};
@@ -17,7 +17,6 @@ use tpsp_proto::config::RunConfig;
 use tpsp_proto::shm::ChunkPublisher;
 use tpsp_proto::v1;
 use tpsp_sim::perturb::{Perturbation, apply};
-use tpsp_sim::rng::Rng;
 use tpsp_sim::source::SceneSource;
 use tpsp_sim::vec_env::{EpisodeStart, FinishedEpisode, VecEnv};
 
@@ -109,6 +108,28 @@ fn eval(
     Ok(())
 }
 
+/// The episode for assignment `s`: the scene as drawn (its stored z from B, if any) composed
+/// with the perturber's new z; paired when the perturber asks for it.
+fn plan_episode(source: &SceneSource, s: &v1::SceneAssignment, item: Option<&v1::PerturbItem>) -> Result<Planned> {
+    let scene = source.get(s.scene_index as usize)?;
+    let base = match &s.base {
+        Some(b) => tpsp_proto::convert::perturbation_from_proto(b).context("the assignment's base z")?,
+        None => Perturbation::ZERO,
+    };
+    let z = match item.and_then(|i| i.z.as_ref()) {
+        Some(z) => tpsp_proto::convert::perturbation_from_proto(z).context("the perturber's z")?,
+        None => base,
+    };
+    let init = apply(&scene, &z)?;
+    let pair = match item {
+        Some(i) if i.paired && i.perturbation_id != 0 => {
+            Some(PairPlan { perturbation_id: i.perturbation_id, original: apply(&scene, &base)? })
+        }
+        _ => None,
+    };
+    Ok(Planned { start: EpisodeStart::new(init, s.seed), pair })
+}
+
 /// Messages from the control-plane thread to the sim loop.
 enum Control {
     Policy(u64, Vec<u8>),
@@ -142,6 +163,7 @@ fn run(args: Args) -> Result<()> {
             role: v1::Role::Actor as i32,
             name: args.name.clone(),
             obs_layout_hash: 0,
+            ..Default::default()
         }))
         .context("joining the coordinator")?
         .into_inner();
@@ -169,27 +191,48 @@ fn run(args: Args) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     let (ctl_tx, ctl_rx) = mpsc::channel::<Control>();
     let prefetch = (a.scene_prefetch as usize).max(1);
-    let (scene_tx, mut scene_rx) = tokio::sync::mpsc::channel::<(EpisodeStart, String)>(prefetch * 4);
+    let (scene_tx, mut scene_rx) = tokio::sync::mpsc::channel::<(Planned, String)>(prefetch * 4);
     let (report_tx, mut report_rx) = tokio::sync::mpsc::unbounded_channel::<(Vec<v1::EpisodeSummary>, u64)>();
+    let (threat_tx, mut threat_rx) = tokio::sync::mpsc::unbounded_channel::<Vec<v1::ThreatReport>>();
+    // The policy version the sim loop collects with, and the perturber's address (from heartbeats).
+    let cur_version = Arc::new(AtomicU64::new(version));
+    let perturber_addr = Arc::new(std::sync::Mutex::new(String::new()));
+    let use_perturber = cfg.perturber.enabled;
     let source = Arc::new(SceneSource::parse(&cfg.run.scenes).context("run.scenes")?);
     {
         let (stop, client, worker_id, lease) = (stop.clone(), client.clone(), join.worker_id, join.lease_ms);
         let source = source.clone();
+        let (cur_version, perturber_addr) = (cur_version.clone(), perturber_addr.clone());
         let handle = rt.handle().clone();
         std::thread::Builder::new().name("actor-ctl".into()).spawn(move || {
             handle.block_on(async move {
                 let mut hb = client.clone();
                 let stop_hb = stop.clone();
+                let addr_hb = perturber_addr.clone();
                 tokio::spawn(async move {
                     loop {
                         tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
                         match hb.heartbeat(v1::HeartbeatRequest { worker_id }).await {
-                            Ok(r) if r.get_ref().stop => stop_hb.store(true, Ordering::SeqCst),
-                            Ok(_) => {}
+                            Ok(r) => {
+                                let r = r.into_inner();
+                                if r.stop {
+                                    stop_hb.store(true, Ordering::SeqCst);
+                                }
+                                *addr_hb.lock().unwrap_or_else(|p| p.into_inner()) = r.perturber_addr;
+                            }
                             Err(e) => tracing::warn!("heartbeat: {e}"),
                         }
                     }
                 });
+                let mut perturber = tpsp_actor::perturb::PerturberLink::new(perturber_addr.clone(), worker_id);
+                if use_perturber {
+                    let mut link = perturber.clone();
+                    tokio::spawn(async move {
+                        while let Some(reports) = threat_rx.recv().await {
+                            link.report(reports).await;
+                        }
+                    });
+                }
                 let mut watch_client = client.clone();
                 let ctl = ctl_tx.clone();
                 tokio::spawn(async move {
@@ -232,8 +275,9 @@ fn run(args: Args) -> Result<()> {
                 // Scene prefetch: keeps the sim loop's queue full, loading scenes here.
                 let mut sc = client.clone();
                 while !stop.load(Ordering::SeqCst) {
+                    let policy_version = cur_version.load(Ordering::SeqCst);
                     let reply = sc
-                        .sample_scenes(v1::SampleScenesRequest { worker_id, count: prefetch as u32, policy_version: 0 })
+                        .sample_scenes(v1::SampleScenesRequest { worker_id, count: prefetch as u32, policy_version })
                         .await;
                     let scenes = match reply {
                         Ok(r) => r.into_inner().scenes,
@@ -243,19 +287,19 @@ fn run(args: Args) -> Result<()> {
                             continue;
                         }
                     };
-                    for s in scenes {
-                        let start = source
-                            .get(s.scene_index as usize)
-                            .map_err(anyhow::Error::from)
-                            .and_then(|scene| Ok(apply(&scene, &Perturbation::ZERO)?));
-                        match start {
-                            Ok(init) => {
+                    // One Perturb call per batch; without a perturber (or while it is down)
+                    // the scenes run as drawn.
+                    let items = if use_perturber { perturber.perturb(policy_version, &scenes).await } else { None };
+                    for (i, s) in scenes.into_iter().enumerate() {
+                        let item = items.as_ref().and_then(|v| v.get(i));
+                        match plan_episode(&source, &s, item) {
+                            Ok(planned) => {
                                 // Waits while the queue is full.
-                                if scene_tx.send((EpisodeStart { init, seed: s.seed }, s.scene_id)).await.is_err() {
+                                if scene_tx.send((planned, s.scene_id)).await.is_err() {
                                     return;
                                 }
                             }
-                            Err(e) => tracing::warn!("scene {}: {e}", s.scene_id),
+                            Err(e) => tracing::warn!("scene {}: {e:#}", s.scene_id),
                         }
                     }
                 }
@@ -267,7 +311,7 @@ fn run(args: Args) -> Result<()> {
     // moves the old id to `ended_ids` (hook calls come in the same order as `finished`).
     let mut scene_ids: Vec<String> = vec![String::new(); num_envs];
     let mut ended_ids: Vec<String> = Vec::new();
-    let mut next = |e: usize, ids: &mut Vec<String>, ended: Option<&mut Vec<String>>| -> EpisodeStart {
+    let mut next = |e: usize, ids: &mut Vec<String>, ended: Option<&mut Vec<String>>| -> Planned {
         match scene_rx.blocking_recv() {
             Some((s, id)) => {
                 let old = std::mem::replace(&mut ids[e], id);
@@ -282,12 +326,15 @@ fn run(args: Args) -> Result<()> {
             }
         }
     };
-    let mut venv = VecEnv::new(cfg.sim, num_envs, 1, a.sim_threads as usize, |e| next(e, &mut scene_ids, None))?;
+    let mut collector = Collector::default();
+    let mut venv = VecEnv::new(cfg.sim, num_envs, 1, a.sim_threads as usize, |e| {
+        let p = next(e, &mut scene_ids, None);
+        collector.plan(e, p)
+    })?;
     venv.track_metrics();
+    venv.set_threat_config(cfg.perturber.threat);
     let chunk = ChunkLayout::new(num_envs, num_steps, layout.dim())?;
     let mut publisher = ChunkPublisher::open(&join.run_id, args.id, chunk.total_bytes())?;
-    let mut rng = Rng::stream(cfg.run.seed, 0xAC70_0000 + args.id as u64);
-    let mut collector = Collector::default();
     let mut finished = Vec::new();
     let mut times = CollectTimes::default();
     let (mut seq, t_start) = (0u64, Instant::now());
@@ -295,7 +342,10 @@ fn run(args: Args) -> Result<()> {
     while !stop.load(Ordering::SeqCst) && !publisher.termination_requested() {
         while let Ok(Control::Policy(v, bytes)) = ctl_rx.try_recv() {
             match policy.load_weights_from(&bytes) {
-                Ok(_) => version = v,
+                Ok(_) => {
+                    version = v;
+                    cur_version.store(v, Ordering::SeqCst);
+                }
                 Err(e) => tracing::error!("policy version {v} refused: {e}"),
             }
         }
@@ -307,7 +357,6 @@ fn run(args: Args) -> Result<()> {
         collector.fill(
             &mut venv,
             &policy,
-            &mut rng,
             &mut w,
             num_steps,
             |e| next(e, &mut scene_ids, Some(&mut ended_ids)),
@@ -322,6 +371,19 @@ fn run(args: Args) -> Result<()> {
         let reports: Vec<v1::EpisodeSummary> =
             finished.iter().zip(&ended_ids).map(|(f, id)| episode_summary(f, id, version)).collect();
         let _ = report_tx.send((reports, (num_envs * num_steps) as u64));
+        if !collector.pairs.is_empty() {
+            let pairs: Vec<v1::ThreatReport> = collector
+                .pairs
+                .drain(..)
+                .map(|p| v1::ThreatReport {
+                    perturbation_id: p.perturbation_id,
+                    c_per: p.c_per,
+                    c_org: p.c_org,
+                    infeasible: p.infeasible,
+                })
+                .collect();
+            let _ = threat_tx.send(pairs);
+        }
         if seq % 20 == 0 {
             let el = t_start.elapsed().as_secs_f64();
             tracing::info!(
@@ -331,6 +393,9 @@ fn run(args: Args) -> Result<()> {
                 "perf/inference_fraction" = times.inference_s / el,
                 "perf/sim_fraction" = times.sim_s / el,
                 "perf/publish_fraction" = publish_s / el,
+                pairs_started = collector.pair_counts.started,
+                pairs_skipped = collector.pair_counts.skipped,
+                shadow_steps = collector.pair_counts.shadow_steps,
                 "chunks published"
             );
         }

@@ -5,6 +5,7 @@
 
 #![forbid(unsafe_code)]
 
+pub mod buffer;
 pub mod plot;
 pub mod rundir;
 pub mod server;

@@ -16,8 +16,8 @@ use tpsp_proto::config::RunConfig;
 use tpsp_proto::v1;
 use tpsp_sim::source::SceneSource;
 
-/// The embedded default run: vanilla PPO on generated scenes with the single_host preset.
-const DEFAULT_CONFIG: &str = include_str!("../../configs/vanilla_ppo.toml");
+/// The embedded default run: full TPSP on generated scenes with the single_host preset.
+const DEFAULT_CONFIG: &str = include_str!("../../configs/tpsp.toml");
 
 #[derive(Parser, Debug)]
 #[command(name = "coordinator", version, about = "TPSP coordinator: run, watch and evaluate training")]
@@ -131,7 +131,12 @@ fn resolve_config(
     mut sets: Vec<String>,
     env_steps: Option<u64>,
 ) -> Result<RunConfig> {
-    let mut layers = vec![DEFAULT_CONFIG.to_string()];
+    // The embedded default (full TPSP) only when no config is given: a config file is complete
+    // on top of the built-in defaults, so `--config vanilla_ppo.toml` runs without a perturber.
+    let mut layers = Vec::new();
+    if config.is_none() && resume.is_none() {
+        layers.push(DEFAULT_CONFIG.to_string());
+    }
     if let Some(dir) = resume {
         layers.push(
             std::fs::read_to_string(dir.join("config.toml"))
@@ -181,7 +186,19 @@ async fn up(
         tpsp_coordinator::server::bind(listen).await.with_context(|| format!("binding {listen}"))?;
     cfg.coordinator.addr = bound.to_string();
     let budget = cfg.run.env_steps;
-    let svc = CoordinatorService::new(Core::new(cfg.clone(), run_id.clone(), source, Some(rundir.clone())));
+    let mut core = Core::new(cfg.clone(), run_id.clone(), source, Some(rundir.clone()));
+    if cfg.perturber.enabled {
+        let path = rundir.root.join(tpsp_coordinator::buffer::BUFFER_LOG_FILE);
+        let (buffer, report) = tpsp_coordinator::buffer::SceneBuffer::recover(&path, cfg.buffer.capacity as usize)
+            .with_context(|| format!("recovering buffer B from {}", path.display()))?;
+        if !buffer.is_empty() || !report.is_clean() {
+            eprintln!("coordinator: buffer B recovered from {}: {report}", path.display());
+        }
+        let log =
+            tpsp_coordinator::buffer::BufferLog::open(&path).with_context(|| format!("opening {}", path.display()))?;
+        core.attach_buffer(buffer, Some(log));
+    }
+    let svc = CoordinatorService::new(core);
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(tpsp_coordinator::server::serve(listener, svc.clone(), async {
         let _ = stop_rx.await;
@@ -219,6 +236,23 @@ async fn up(
             env: env.clone(),
             log: rundir.log_path("learner", 0),
         }];
+        if cfg.perturber.enabled {
+            specs.push(ChildSpec {
+                role: "perturber".into(),
+                id: 0,
+                program: sibling_binary("perturber"),
+                args: vec![
+                    "--coordinator".into(),
+                    coord.clone(),
+                    "--name".into(),
+                    "perturber-0".into(),
+                    "--run-dir".into(),
+                    root.display().to_string(),
+                ],
+                env: env.clone(),
+                log: rundir.log_path("perturber", 0),
+            });
+        }
         for i in 0..cfg.actor.num_actors {
             specs.push(ChildSpec {
                 role: "actor".into(),
@@ -300,8 +334,16 @@ async fn up(
         };
         if last_print.elapsed() >= Duration::from_secs(2) {
             last_print = Instant::now();
+            let pert = match &st.perturber {
+                Some(p) => format!(
+                    "  λ {:.2}  |B| {}  p_B {:.2}  Δξ {:+.3}  G_φ updates {}",
+                    p.lambda, st.buffer_size, st.p_buffer, p.delta_xi_mean, p.updates
+                ),
+                None if cfg.perturber.enabled => "  (perturber not reporting yet)".into(),
+                None => String::new(),
+            };
             eprint!(
-                "\rv{:<5} steps {:>10}/{budget}  sps {:>7.0}  return {:>7.3}  collision {:>5.1}%  off-road {:>5.1}%  goal {:>5.1}%  workers {}   ",
+                "\rv{:<5} steps {:>10}/{budget}  sps {:>7.0}  return {:>7.3}  collision {:>5.1}%  off-road {:>5.1}%  goal {:>5.1}%  workers {}{pert}   ",
                 st.policy_version,
                 st.env_steps,
                 st.sps,

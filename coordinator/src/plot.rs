@@ -7,8 +7,22 @@ use std::path::{Path, PathBuf};
 use tiny_skia::{Color, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
 /// Metrics drawn, by column name.
-pub const PLOTTED: &[&str] =
-    &["return", "goal_rate", "collision_rate", "off_road_rate", "nc", "dac", "ttc", "ep", "sps"];
+pub const PLOTTED: &[&str] = &[
+    "return",
+    "goal_rate",
+    "collision_rate",
+    "off_road_rate",
+    "nc",
+    "dac",
+    "ttc",
+    "ep",
+    "sps",
+    "xi_per",
+    "delta_xi",
+    "lambda",
+    "buffer_size",
+    "p_buffer",
+];
 
 fn col(name: &str) -> Option<usize> {
     METRICS_COLUMNS.iter().position(|c| *c == name)

@@ -20,6 +20,15 @@ pub const METRICS_COLUMNS: &[&str] = &[
     "ttc",
     "ep",
     "elapsed_s",
+    "xi_per",
+    "xi_org",
+    "delta_xi",
+    "delta_xi_std",
+    "lambda",
+    "buffer_size",
+    "p_buffer",
+    "perturber_updates",
+    "infeasible_fraction",
 ];
 
 /// One `metrics.csv` row.
@@ -39,6 +48,24 @@ pub struct MetricsRow {
     pub ttc: f64,
     pub ep: f64,
     pub elapsed_s: f64,
+    /// The perturber's figures over the reports since the previous row; `None` in a run
+    /// without a perturber, or when no paired report arrived.
+    pub perturber: Option<PerturberRow>,
+    /// |B| and p_B (0 without a perturber).
+    pub buffer_size: u64,
+    pub p_buffer: f64,
+}
+
+/// The perturber's part of a `metrics.csv` row.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PerturberRow {
+    pub xi_per: f64,
+    pub xi_org: f64,
+    pub delta_xi: f64,
+    pub delta_xi_std: f64,
+    pub lambda: f64,
+    pub updates: u64,
+    pub infeasible_fraction: f64,
 }
 
 impl MetricsRow {
@@ -46,7 +73,7 @@ impl MetricsRow {
         // Rates over zero episodes are unknown, not zero: leave them empty.
         let rate = |v: f64| if self.episodes == 0 { String::new() } else { format!("{v:.6}") };
         format!(
-            "{},{},{:.4},{:.1},{},{},{},{},{},{},{},{},{},{:.2}\n",
+            "{},{},{:.4},{:.1},{},{},{},{},{},{},{},{},{},{:.2},{}\n",
             self.version,
             self.env_steps,
             self.km,
@@ -60,8 +87,27 @@ impl MetricsRow {
             rate(self.dac),
             rate(self.ttc),
             rate(self.ep),
-            self.elapsed_s
+            self.elapsed_s,
+            self.perturber_csv()
         )
+    }
+
+    fn perturber_csv(&self) -> String {
+        match &self.perturber {
+            None => format!(",,,,,{},{:.4},,", self.buffer_size, self.p_buffer),
+            Some(p) => format!(
+                "{:.6},{:.6},{:.6},{:.6},{:.4},{},{:.4},{},{:.4}",
+                p.xi_per,
+                p.xi_org,
+                p.delta_xi,
+                p.delta_xi_std,
+                p.lambda,
+                self.buffer_size,
+                self.p_buffer,
+                p.updates,
+                p.infeasible_fraction
+            ),
+        }
     }
 }
 

@@ -78,7 +78,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         }
         let info = JoinInfo::try_from(r)?;
         let mut c = self.core();
-        let id = c.join(info.role.into(), info.name.clone());
+        let id = c.join(info.role.into(), info.name.clone(), info.advertise_addr.clone());
         tracing::info!(worker_id = id, role = ?info.role, name = %info.name, "joined");
         Ok(Response::new(v1::JoinReply {
             worker_id: id,
@@ -100,6 +100,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
             lease_ms: c.cfg.coordinator.lease_ms,
             stop: c.stopping,
             latest_policy_version: c.latest_version(),
+            perturber_addr: c.perturber_addr.clone().unwrap_or_default(),
         }))
     }
 
@@ -221,6 +222,30 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         Ok(Response::new(v1::ReportEpisodesReply { accepted: episodes.len() as u64 }))
     }
 
+    async fn push_buffer(&self, req: Request<v1::PushBufferRequest>) -> Result<Response<v1::PushBufferReply>, Status> {
+        self.authorize(&req)?;
+        let r = req.into_inner();
+        if r.worker_id == 0 {
+            return Err(Status::invalid_argument("worker_id: must be set (the id Join returned)"));
+        }
+        let num_scenes = self.core().source_len() as u64;
+        let entries = r
+            .candidates
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                buffer_entry(c, num_scenes).map_err(|e| Status::invalid_argument(format!("candidates[{i}].{e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        if let Some(s) = &r.stats {
+            check_perturber_stats(s).map_err(|e| Status::invalid_argument(format!("stats.{e}")))?;
+        }
+        let mut c = self.core();
+        let accepted = c.push_buffer(entries, r.stats);
+        let buffer_size = c.buffer.as_ref().map_or(0, |b| b.len() as u64);
+        Ok(Response::new(v1::PushBufferReply { accepted, buffer_size }))
+    }
+
     async fn get_stats(&self, _req: Request<v1::GetStatsRequest>) -> Result<Response<v1::Stats>, Status> {
         Ok(Response::new(self.core().stats()))
     }
@@ -236,4 +261,51 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         let ticks = tokio_stream::wrappers::IntervalStream::new(tokio::time::interval(interval));
         Ok(Response::new(Box::pin(ticks.map(move |_| Ok(this.core().stats())))))
     }
+}
+
+/// A checked buffer candidate.
+fn buffer_entry(c: &v1::BufferCandidate, num_scenes: u64) -> Result<crate::buffer::BufferEntry, String> {
+    if c.scene_id.is_empty() || c.scene_id.len() > tpsp_proto::convert::MAX_SCENE_ID_BYTES {
+        return Err(format!("scene_id: must hold 1..={} bytes", tpsp_proto::convert::MAX_SCENE_ID_BYTES));
+    }
+    if c.scene_index >= num_scenes {
+        return Err(format!("scene_index: {} is out of range (D holds {num_scenes} scenes)", c.scene_index));
+    }
+    let z = c.z.as_ref().ok_or("z: must be set")?;
+    let z = tpsp_proto::convert::perturbation_from_proto(z).map_err(|e| format!("z.{e}"))?;
+    if !(0.0..=1.0).contains(&c.xi_per) {
+        return Err(format!("xi_per: must be in [0, 1], got {}", c.xi_per));
+    }
+    if !(-1.0..=1.0).contains(&c.delta_xi) {
+        return Err(format!("delta_xi: must be in [-1, 1], got {}", c.delta_xi));
+    }
+    Ok(crate::buffer::BufferEntry {
+        scene_id: c.scene_id.clone(),
+        scene_index: c.scene_index,
+        z,
+        xi_per: c.xi_per,
+        dxi: c.delta_xi,
+        version: c.policy_version,
+    })
+}
+
+fn check_perturber_stats(s: &v1::PerturberStats) -> Result<(), String> {
+    for (k, v) in [
+        ("lambda", s.lambda),
+        ("delta_xi_mean", s.delta_xi_mean),
+        ("delta_xi_std", s.delta_xi_std),
+        ("xi_per_mean", s.xi_per_mean),
+        ("xi_org_mean", s.xi_org_mean),
+        ("infeasible_fraction", s.infeasible_fraction),
+        ("loss", s.loss),
+        ("entropy", s.entropy),
+    ] {
+        if !v.is_finite() {
+            return Err(format!("{k}: must be finite, got {v}"));
+        }
+    }
+    if s.mode.len() > 32 {
+        return Err("mode: at most 32 bytes".into());
+    }
+    Ok(())
 }

@@ -2,7 +2,8 @@
 //! scene sampler over D, and per-version episode statistics that become `metrics.csv` rows.
 //! The gRPC service ([`crate::service`]) is a thin layer over it.
 
-use crate::rundir::{MetricsRow, RunDir};
+use crate::buffer::{BufferEntry, BufferLog, SceneBuffer};
+use crate::rundir::{MetricsRow, PerturberRow, RunDir};
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 use std::time::Instant;
@@ -61,6 +62,30 @@ impl EpisodeAgg {
     }
 }
 
+/// Sums over the perturber's reports since the last published version, weighted by the
+/// number of paired reports behind each push.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PerturberAgg {
+    pub reports: u64,
+    pub xi_per: f64,
+    pub xi_org: f64,
+    pub dxi: f64,
+    pub dxi_sq: f64,
+    pub infeasible: f64,
+}
+
+impl PerturberAgg {
+    fn add(&mut self, s: &v1::PerturberStats, new_reports: u64) {
+        let n = new_reports as f64;
+        self.reports += new_reports;
+        self.xi_per += s.xi_per_mean * n;
+        self.xi_org += s.xi_org_mean * n;
+        self.dxi += s.delta_xi_mean * n;
+        self.dxi_sq += (s.delta_xi_std * s.delta_xi_std + s.delta_xi_mean * s.delta_xi_mean) * n;
+        self.infeasible += s.infeasible_fraction * n;
+    }
+}
+
 /// Mutable coordinator state (behind one mutex; every operation is short).
 #[derive(Debug)]
 pub struct Core {
@@ -82,6 +107,16 @@ pub struct Core {
     version_env_steps: u64,
     rundir: Option<RunDir>,
     pub stopping: bool,
+    /// Buffer B and its durable log (runs with a perturber).
+    pub buffer: Option<SceneBuffer>,
+    buffer_log: Option<BufferLog>,
+    /// The live perturber's address and its latest stats.
+    pub perturber_addr: Option<String>,
+    pub perturber_stats: Option<v1::PerturberStats>,
+    pagg: PerturberAgg,
+    /// Scenes drawn from B / from D.
+    pub drawn_from_buffer: u64,
+    pub drawn_from_data: u64,
 }
 
 impl Core {
@@ -105,14 +140,56 @@ impl Core {
             version_env_steps: 0,
             rundir,
             stopping: false,
+            buffer: None,
+            buffer_log: None,
+            perturber_addr: None,
+            perturber_stats: None,
+            pagg: PerturberAgg::default(),
+            drawn_from_buffer: 0,
+            drawn_from_data: 0,
         }
     }
 
-    pub fn join(&mut self, role: v1::Role, name: String) -> u64 {
+    /// Use buffer B (recovered from `buffer.jsonl` by the caller), appending to `log`.
+    pub fn attach_buffer(&mut self, buffer: SceneBuffer, log: Option<BufferLog>) {
+        self.buffer = Some(buffer);
+        self.buffer_log = log;
+    }
+
+    /// p_B now.
+    pub fn p_buffer(&self) -> f32 {
+        self.cfg.p_buffer(self.env_steps)
+    }
+
+    /// Offer candidates to B; returns how many were stored. Invalid candidates are refused
+    /// before anything is stored (the caller checked them); a failing log write is reported
+    /// and the entries stay in memory.
+    pub fn push_buffer(&mut self, entries: Vec<BufferEntry>, stats: Option<v1::PerturberStats>) -> u64 {
+        if let Some(s) = stats {
+            let prev = self.perturber_stats.as_ref().map_or(0, |p| p.reports);
+            // A restarted perturber counts from 0 again.
+            let new = if s.reports >= prev { s.reports - prev } else { s.reports };
+            self.pagg.add(&s, new);
+            self.perturber_stats = Some(s);
+        }
+        let Some(buf) = self.buffer.as_mut() else { return 0 };
+        let out = buf.insert_batch(entries);
+        if let Some(log) = self.buffer_log.as_mut()
+            && let Err(e) = log.append_batch(&out.accepted)
+        {
+            tracing::error!("cannot append to buffer.jsonl: {e}");
+        }
+        out.accepted.len() as u64
+    }
+
+    pub fn join(&mut self, role: v1::Role, name: String, addr: Option<String>) -> u64 {
         // A restarted worker re-joins under the same name: drop its old entry.
         self.members.retain(|_, m| !(m.name == name && m.role == role));
         let id = self.next_worker;
         self.next_worker += 1;
+        if role == v1::Role::Perturber {
+            self.perturber_addr = addr;
+        }
         self.members.insert(id, Member { role, name, last_seen: Instant::now() });
         id
     }
@@ -132,6 +209,9 @@ impl Core {
     pub fn expire(&mut self) {
         let lease = std::time::Duration::from_millis(self.cfg.coordinator.lease_ms as u64);
         self.members.retain(|_, m| m.last_seen.elapsed() <= lease);
+        if !self.members.values().any(|m| m.role == v1::Role::Perturber) {
+            self.perturber_addr = None;
+        }
     }
 
     pub fn latest_version(&self) -> u64 {
@@ -175,7 +255,11 @@ impl Core {
             ttc: a.mean(a.ttc),
             ep: a.mean(a.ep),
             elapsed_s: self.started.elapsed().as_secs_f64(),
+            perturber: self.perturber_row(),
+            buffer_size: self.buffer.as_ref().map_or(0, |b| b.len() as u64),
+            p_buffer: self.p_buffer() as f64,
         };
+        self.pagg = PerturberAgg::default();
         if let Some(rd) = &self.rundir
             && let Err(e) = rd.append_metrics(&row)
         {
@@ -188,16 +272,57 @@ impl Core {
         self.agg = EpisodeAgg::default();
     }
 
-    /// Draw `count` scene assignments from D.
+    fn perturber_row(&self) -> Option<PerturberRow> {
+        let s = self.perturber_stats.as_ref()?;
+        let g = &self.pagg;
+        if g.reports == 0 {
+            return Some(PerturberRow { lambda: s.lambda, updates: s.updates, ..Default::default() });
+        }
+        let n = g.reports as f64;
+        let mean = g.dxi / n;
+        Some(PerturberRow {
+            xi_per: g.xi_per / n,
+            xi_org: g.xi_org / n,
+            delta_xi: mean,
+            delta_xi_std: (g.dxi_sq / n - mean * mean).max(0.0).sqrt(),
+            lambda: s.lambda,
+            updates: s.updates,
+            infeasible_fraction: g.infeasible / n,
+        })
+    }
+
+    /// Draw `count` scene assignments from D ∪ B: each comes from B with probability p_B (when
+    /// B holds anything) and then carries its stored z as `base`.
     pub fn sample(&mut self, count: u32) -> Result<Vec<v1::SceneAssignment>, String> {
         let n = self.source.len() as u64;
+        let p_b = self.p_buffer();
         let mut out = Vec::with_capacity(count as usize);
         for _ in 0..count {
+            let from_b = p_b > 0.0 && self.rng.f32() < p_b;
+            if from_b
+                && let Some(b) = self.buffer.as_ref()
+                && let Some(e) = b.sample(self.rng.next_u64())
+            {
+                out.push(v1::SceneAssignment {
+                    scene_id: e.scene_id.clone(),
+                    seed: self.rng.next_u64(),
+                    scene_index: e.scene_index,
+                    base: Some(tpsp_proto::convert::perturbation_to_proto(&e.z)),
+                });
+                self.drawn_from_buffer += 1;
+                continue;
+            }
             let idx = self.rng.below(n);
             let scene_id = self.source.id(idx as usize).map_err(|e| e.to_string())?;
-            out.push(v1::SceneAssignment { scene_id, seed: self.rng.next_u64(), scene_index: idx });
+            out.push(v1::SceneAssignment { scene_id, seed: self.rng.next_u64(), scene_index: idx, base: None });
+            self.drawn_from_data += 1;
         }
         Ok(out)
+    }
+
+    /// Number of scenes in the run's source D.
+    pub fn source_len(&self) -> usize {
+        self.source.len()
     }
 
     pub fn report(&mut self, episodes: &[tpsp_proto::convert::EpisodeReport], env_steps: u64) {
@@ -246,6 +371,10 @@ impl Core {
                 .collect(),
             elapsed_s: self.started.elapsed().as_secs_f64(),
             stopping: self.stopping,
+            buffer_size: self.buffer.as_ref().map_or(0, |b| b.len() as u64),
+            p_buffer: self.p_buffer() as f64,
+            perturber: self.perturber_stats.clone(),
+            buffer_xi_mean: self.buffer.as_ref().and_then(|b| b.mean_xi_per()).unwrap_or(0.0) as f64,
         }
     }
 

@@ -9,9 +9,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-use tpsp_learner::adamw::{AdamW, AdamWConfig};
 use tpsp_learner::batcher::{Batcher, Returns};
 use tpsp_learner::ppo::{Batch, PpoConfig, update};
+use tpsp_policy::optim::{AdamW, AdamWConfig};
 use tpsp_policy::{Policy, PolicyConfig, SnapshotMeta};
 use tpsp_proto::chunk::{ChunkView, Expectation};
 use tpsp_proto::client::{CoordinatorClient, connect};
@@ -72,6 +72,7 @@ fn run(args: Args) -> Result<()> {
             role: v1::Role::Learner as i32,
             name: args.name.clone(),
             obs_layout_hash: 0,
+            ..Default::default()
         }))
         .context("joining the coordinator")?
         .into_inner();

@@ -3,12 +3,12 @@
 //! value loss and entropy bonus, advantages normalised per minibatch, global-norm gradient clip
 //! and AdamW.
 
-use crate::adamw::AdamW;
 use candle_core::{Device, Tensor};
 use tpsp_policy::PolicyError;
 
 /// Results of this module (candle errors convert into [`PolicyError`]).
 pub type Result<T> = std::result::Result<T, PolicyError>;
+use tpsp_policy::optim::AdamW;
 use tpsp_policy::{Policy, log_prob_entropy};
 use tpsp_sim::rng::Rng;
 

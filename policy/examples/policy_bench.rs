@@ -87,7 +87,7 @@ fn sim_observations(rows: usize) -> Result<Vec<f32>> {
     let mut next = 0usize;
     let mut hook = |_e: usize| {
         next += 1;
-        EpisodeStart { init: inits[next % inits.len()].clone(), seed: next as u64 }
+        EpisodeStart::new(inits[next % inits.len()].clone(), next as u64)
     };
     let cfg = SimConfig::default();
     let mut venv = VecEnv::new(cfg, num_envs, 1, THREADS, &mut hook)?;

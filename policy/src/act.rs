@@ -24,6 +24,28 @@ impl Policy {
         self.act_with(obs, batch, actions, logp, value, |row, scratch| sample_row(row, rng.f32(), scratch))
     }
 
+    /// Like [`Policy::act`] with the uniform of each row given (`uniforms[i]` in [0, 1) for row
+    /// i): callers that keep one random stream per env (paired rollouts) draw them themselves.
+    pub fn act_uniform(
+        &self,
+        obs: &[f32],
+        batch: usize,
+        uniforms: &[f32],
+        actions: &mut [u16],
+        logp: &mut [f32],
+        value: &mut [f32],
+    ) -> Result<()> {
+        if uniforms.len() != batch {
+            return Err(PolicyError::Shape(format!("uniforms has {} values, want batch {batch}", uniforms.len())));
+        }
+        let mut row_idx = 0;
+        self.act_with(obs, batch, actions, logp, value, |row, scratch| {
+            let r = sample_row(row, uniforms[row_idx], scratch);
+            row_idx += 1;
+            r
+        })
+    }
+
     /// Like [`Policy::act`] with the most probable action (first on ties); uses no randomness.
     pub fn act_greedy(
         &self,

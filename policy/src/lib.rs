@@ -13,6 +13,8 @@
 //!   fused log-prob/entropy op), about 30× faster to train than the same network in stock
 //!   candle ops (`examples/policy_bench.rs`).
 //! - [`clip_grad_norm`]: global-norm gradient clipping over a candle `GradStore`.
+//! - [`optim`]: AdamW with global-norm clipping and checkpointable state, shared by the learner
+//!   (π_θ) and the perturber (G_φ, as Adam with weight decay 0).
 //!
 //! Processes that train or run π_θ on a small host should start with `CANDLE_NUM_THREADS=1`
 //! (candle's element-wise ops inline instead of on a second, spinning thread pool that competes
@@ -41,6 +43,7 @@ mod grad;
 mod init;
 pub mod kernels;
 mod net;
+pub mod optim;
 mod snapshot;
 
 pub use config::PolicyConfig;

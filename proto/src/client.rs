@@ -33,6 +33,21 @@ impl tonic::service::Interceptor for Auth {
 /// The coordinator client every role uses.
 pub type CoordinatorClient = v1::coordinator_client::CoordinatorClient<InterceptedService<Channel, Auth>>;
 
+/// The perturber client actors use.
+pub type PerturberClient = v1::perturber_client::PerturberClient<InterceptedService<Channel, Auth>>;
+
+/// Connect to a perturber at `url` once (no retries: callers fall back and try again later).
+pub async fn connect_perturber(url: &str) -> Result<PerturberClient, ClientError> {
+    let ep = Endpoint::from_shared(url.to_string())
+        .map_err(|e| ClientError::Address(url.into(), e.to_string()))?
+        .tcp_nodelay(true)
+        .connect_timeout(Duration::from_secs(2))
+        .timeout(Duration::from_secs(30));
+    let ch =
+        ep.connect().await.map_err(|e| ClientError::Unreachable(url.into(), Duration::from_secs(2), e.to_string()))?;
+    Ok(v1::perturber_client::PerturberClient::with_interceptor(ch, Auth::from_env()).max_decoding_message_size(8 << 20))
+}
+
 /// A client error.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {

@@ -146,6 +146,87 @@ impl Default for CoordinatorSection {
     }
 }
 
+/// `[perturber]` — G_φ and the Perturber service (paper Table 4; ARCHITECTURE §7).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PerturberSection {
+    /// Run a perturber: scenes are perturbed, paired rollouts scored, buffer B filled
+    /// (default false: vanilla PPO).
+    pub enabled: bool,
+    /// `tpsp` (full method) | `tpsp_no_pa` (no policy feature e_policy) | `random`
+    /// (z = λ·z_max ⊙ tanh(ε) on K random objects) (default "tpsp").
+    pub mode: String,
+    /// gRPC listen address of the perturber (default 127.0.0.1:50062).
+    pub addr: String,
+    /// Every `update_interval`-th policy version is an update iteration: its episodes run
+    /// paired original rollouts and their reports train G_φ (default 4).
+    pub update_interval: u64,
+    /// Paired reports that make one G_φ update batch (default 128).
+    pub update_batch: u32,
+    /// Adam learning rate of G_φ (default 1e-4).
+    pub lr: f64,
+    /// Entropy coefficient c_ent (default 0.01).
+    pub ent_coef: f32,
+    /// Global gradient-norm clip (default 0.5).
+    pub max_grad_norm: f32,
+    /// Perturbation scale λ at the start of the run (default 0.2).
+    pub lambda_start: f32,
+    /// λ at the end of the run; it moves linearly with env steps (default 1.0).
+    pub lambda_end: f32,
+    /// Checkpoint G_φ every N updates (default 10).
+    pub checkpoint_every: u64,
+    /// Perturber compute threads (default 1).
+    pub threads: u32,
+    /// Per-dimension bounds z_max (defaults of ARCHITECTURE §3).
+    pub z_max: tpsp_sim::ZMax,
+    /// Threat weights and scales for ξ (defaults of ARCHITECTURE §5).
+    pub threat: tpsp_sim::threat::ThreatConfig,
+}
+
+impl Default for PerturberSection {
+    fn default() -> Self {
+        PerturberSection {
+            enabled: false,
+            mode: "tpsp".into(),
+            addr: "127.0.0.1:50062".into(),
+            update_interval: 4,
+            update_batch: 128,
+            lr: 1e-4,
+            ent_coef: 0.01,
+            max_grad_norm: 0.5,
+            lambda_start: 0.2,
+            lambda_end: 1.0,
+            checkpoint_every: 10,
+            threads: 1,
+            z_max: tpsp_sim::ZMax::default(),
+            threat: tpsp_sim::threat::ThreatConfig::default(),
+        }
+    }
+}
+
+/// The perturber modes.
+pub const PERTURBER_MODES: &[&str] = &["tpsp", "tpsp_no_pa", "random"];
+
+/// `[buffer]` — scene buffer B (ARCHITECTURE §7, ours).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BufferSection {
+    /// Entries kept; the lowest ξ is evicted first (default 10,000).
+    pub capacity: u32,
+    /// Share p_B of scenes drawn from B at the start of the run (default 0.0).
+    pub p_start: f32,
+    /// p_B at the end of the run; it moves linearly with env steps (default 0.5).
+    pub p_end: f32,
+    /// A candidate needs Δξ > 0 and ξ_per in this top fraction of its update batch (default 0.25).
+    pub top_fraction: f32,
+}
+
+impl Default for BufferSection {
+    fn default() -> Self {
+        BufferSection { capacity: 10_000, p_start: 0.0, p_end: 0.5, top_fraction: 0.25 }
+    }
+}
+
 /// The whole run configuration.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -155,6 +236,8 @@ pub struct RunConfig {
     pub actor: ActorSection,
     pub learner: LearnerSection,
     pub coordinator: CoordinatorSection,
+    pub perturber: PerturberSection,
+    pub buffer: BufferSection,
 }
 
 /// A bad configuration: every problem found.
@@ -302,7 +385,82 @@ impl RunConfig {
         if self.coordinator.lease_ms < 500 {
             e.push(format!("coordinator.lease_ms must be ≥ 500, got {}", self.coordinator.lease_ms));
         }
+        let p = &self.perturber;
+        if !PERTURBER_MODES.contains(&p.mode.as_str()) {
+            e.push(format!("perturber.mode must be one of {PERTURBER_MODES:?}, got {:?}", p.mode));
+        }
+        if p.addr.parse::<std::net::SocketAddr>().is_err() {
+            e.push(format!("perturber.addr must be host:port, got {:?}", p.addr));
+        }
+        if p.update_interval == 0 || p.update_batch < 2 {
+            e.push(format!(
+                "perturber.update_interval must be ≥ 1 and perturber.update_batch ≥ 2, got {} and {}",
+                p.update_interval, p.update_batch
+            ));
+        }
+        if !(p.lr > 0.0 && p.lr.is_finite()) {
+            e.push(format!("perturber.lr must be positive, got {}", p.lr));
+        }
+        for (k, v) in [
+            ("perturber.ent_coef", p.ent_coef),
+            ("perturber.max_grad_norm", p.max_grad_norm),
+            ("perturber.lambda_start", p.lambda_start),
+            ("perturber.lambda_end", p.lambda_end),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                e.push(format!("{k} must be ≥ 0, got {v}"));
+            }
+        }
+        if p.lambda_start > 1.0 || p.lambda_end > 1.0 {
+            e.push("perturber.lambda_start and perturber.lambda_end must be ≤ 1 (λ scales z_max)".into());
+        }
+        if p.threads == 0 {
+            e.push("perturber.threads must be ≥ 1".into());
+        }
+        if let Err(s) = p.z_max.validate() {
+            e.push(format!("perturber.{s}"));
+        }
+        if let Err(s) = p.threat.validate() {
+            e.extend(s.0.into_iter().map(|m| format!("perturber.threat.{m}")));
+        }
+        let b = &self.buffer;
+        if b.capacity == 0 {
+            e.push("buffer.capacity must be ≥ 1".into());
+        }
+        for (k, v) in
+            [("buffer.p_start", b.p_start), ("buffer.p_end", b.p_end), ("buffer.top_fraction", b.top_fraction)]
+        {
+            if !(0.0..=1.0).contains(&v) {
+                e.push(format!("{k} must be in [0, 1], got {v}"));
+            }
+        }
         if e.is_empty() { Ok(()) } else { Err(ConfigError::Invalid(e)) }
+    }
+
+    /// Fraction of the run done after `env_steps` steps, in [0, 1]: the clock of the λ and
+    /// p_B schedules.
+    pub fn progress(&self, env_steps: u64) -> f32 {
+        (env_steps as f64 / self.run.env_steps.max(1) as f64).clamp(0.0, 1.0) as f32
+    }
+
+    /// Perturbation scale λ after `env_steps` steps (linear from `lambda_start` to `lambda_end`).
+    pub fn lambda(&self, env_steps: u64) -> f32 {
+        let p = &self.perturber;
+        p.lambda_start + (p.lambda_end - p.lambda_start) * self.progress(env_steps)
+    }
+
+    /// Share p_B of scenes drawn from buffer B after `env_steps` steps (0 without a perturber).
+    pub fn p_buffer(&self, env_steps: u64) -> f32 {
+        if !self.perturber.enabled {
+            return 0.0;
+        }
+        let b = &self.buffer;
+        b.p_start + (b.p_end - b.p_start) * self.progress(env_steps)
+    }
+
+    /// Is policy version `v` an update iteration of the perturber (versions 1, 1 + interval, …)?
+    pub fn is_update_iteration(&self, version: u64) -> bool {
+        version >= 1 && (version - 1).is_multiple_of(self.perturber.update_interval.max(1))
     }
 }
 
@@ -340,5 +498,31 @@ mod tests {
             assert!(e.contains(k), "{e}");
         }
         assert!(RunConfig::from_layers(&["[learner]\nbogus = 1"], &[]).is_err());
+        let e = RunConfig::from_layers(
+            &[""],
+            &["perturber.mode=bogus".into(), "buffer.p_end=2".into(), "perturber.z_max.obj_dv=1.5".into()],
+        )
+        .unwrap_err()
+        .to_string();
+        for k in ["perturber.mode", "buffer.p_end", "perturber.z_max.obj_dv"] {
+            assert!(e.contains(k), "{e}");
+        }
+    }
+
+    #[test]
+    fn schedules_are_linear_in_env_steps() {
+        let mut c = RunConfig::default();
+        c.run.env_steps = 1000;
+        assert_eq!(c.lambda(0), 0.2);
+        assert!((c.lambda(500) - 0.6).abs() < 1e-6);
+        assert_eq!(c.lambda(1000), 1.0);
+        assert_eq!(c.lambda(5000), 1.0, "clamped past the budget");
+        assert_eq!(c.p_buffer(500), 0.0, "no perturber, no B");
+        c.perturber.enabled = true;
+        assert_eq!(c.p_buffer(0), 0.0);
+        assert!((c.p_buffer(500) - 0.25).abs() < 1e-6);
+        assert_eq!(c.p_buffer(1000), 0.5);
+        let updates: Vec<u64> = (0..10).filter(|&v| c.is_update_iteration(v)).collect();
+        assert_eq!(updates, vec![1, 5, 9]);
     }
 }

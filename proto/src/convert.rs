@@ -103,6 +103,8 @@ pub struct JoinInfo {
     pub name: String,
     /// Non-zero.
     pub obs_layout_hash: u64,
+    /// Where the worker serves gRPC (`http://host:port`), if it does.
+    pub advertise_addr: Option<String>,
 }
 
 impl TryFrom<v1::JoinRequest> for JoinInfo {
@@ -122,7 +124,17 @@ impl TryFrom<v1::JoinRequest> for JoinInfo {
         }
         // 0: the worker adopts the run's layout from `JoinReply.config_toml` (the coordinator
         // checks a non-zero hash against the run's).
-        Ok(Self { role, name: req.name, obs_layout_hash: req.obs_layout_hash })
+        let advertise_addr = match req.advertise_addr.as_str() {
+            "" => None,
+            a if a.len() <= 256
+                && (a.starts_with("http://") || a.starts_with("https://"))
+                && !a.chars().any(|c| c.is_control() || c.is_whitespace()) =>
+            {
+                Some(a.to_string())
+            }
+            a => return Err(FieldError::new("advertise_addr", format!("must be http(s)://host:port, got {a:?}"))),
+        };
+        Ok(Self { role, name: req.name, obs_layout_hash: req.obs_layout_hash, advertise_addr })
     }
 }
 
@@ -276,6 +288,9 @@ impl TryFrom<v1::ReportEpisodesRequest> for EpisodeBatch {
         Ok(Self { worker_id, episodes, env_steps: req.env_steps })
     }
 }
+
+pub mod perturb;
+pub use perturb::{ThreatBatch, ThreatSeries, perturbation_from_proto, perturbation_to_proto};
 
 #[cfg(test)]
 mod tests;

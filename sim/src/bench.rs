@@ -55,7 +55,7 @@ pub fn run(
     let mut next = 0usize;
     let mut hook = |_e: usize| {
         next += 1;
-        EpisodeStart { init: inits[next % inits.len()].clone(), seed: next as u64 }
+        EpisodeStart::new(inits[next % inits.len()].clone(), next as u64)
     };
     let mut venv = VecEnv::new(cfg.sim, cfg.num_envs, cfg.agents_per_env, cfg.threads, &mut hook)?;
     let max_obj = inits.iter().map(|i| i.scene.objects.num_objects).max().unwrap_or(0);

@@ -8,6 +8,7 @@
 
 use crate::config::SimConfig;
 use crate::perturb::EpisodeInit;
+use crate::threat::{ThreatConfig, step_threat};
 use crate::world::{ObsScratch, World, write_obs};
 use rayon::prelude::*;
 
@@ -17,6 +18,16 @@ pub struct EpisodeStart {
     pub init: EpisodeInit,
     /// Seed of the episode's random streams (action sampling in the actor).
     pub seed: u64,
+    /// Record the ego's step threat c_t (t = 0..T) of this episode (paired rollouts); read it
+    /// back with [`VecEnv::finished_threat`] once the episode ended.
+    pub track_threat: bool,
+}
+
+impl EpisodeStart {
+    /// An episode without threat tracking.
+    pub fn new(init: EpisodeInit, seed: u64) -> EpisodeStart {
+        EpisodeStart { init, seed, track_threat: false }
+    }
 }
 
 /// Summary of an episode that ended at the last step.
@@ -52,9 +63,52 @@ struct Slot {
     zeroed: Vec<bool>,
     /// Per-episode safety metrics of the ego (when enabled).
     metrics: Option<crate::metrics::MetricsTracker>,
+    /// A parked slot is not stepped (its obs rows stay as they are).
+    active: bool,
+    /// c_t of the running episode (when `tracking_threat`) and of the last ended one.
+    tracking_threat: bool,
+    threat_cfg: ThreatConfig,
+    threat: Vec<f32>,
+    last_threat: Vec<f32>,
 }
 
+/// Room reserved for threat series: T + 1 = 81 states of an 80-step episode, with slack.
+const THREAT_SERIES_CAPACITY: usize = 128;
+
 impl Slot {
+    fn new(cfg: &SimConfig, s: &EpisodeStart) -> Slot {
+        let mut slot = Slot {
+            world: World::new(*cfg, &s.init),
+            scratch: ObsScratch::default(),
+            seed: s.seed,
+            collided: false,
+            off_road: false,
+            goal: false,
+            ended: false,
+            zeroed: Vec::new(),
+            metrics: None,
+            active: true,
+            tracking_threat: false,
+            threat_cfg: ThreatConfig::default(),
+            threat: Vec::new(),
+            last_threat: Vec::new(),
+        };
+        slot.arm_threat(s.track_threat);
+        slot
+    }
+
+    fn arm_threat(&mut self, on: bool) {
+        self.tracking_threat = on;
+        self.threat.clear();
+        if on {
+            if self.threat.capacity() < THREAT_SERIES_CAPACITY {
+                self.threat.reserve(THREAT_SERIES_CAPACITY);
+                self.last_threat.reserve(THREAT_SERIES_CAPACITY);
+            }
+            self.threat.push(step_threat(&self.world, &self.threat_cfg).c_t);
+        }
+    }
+
     fn start(&mut self, s: &EpisodeStart) {
         let scene = &s.init.scene;
         self.scratch.reserve(scene.objects.num_objects, scene.map.segments.len());
@@ -68,6 +122,8 @@ impl Slot {
         self.off_road = false;
         self.goal = false;
         self.ended = false;
+        self.active = true;
+        self.arm_threat(s.track_threat);
     }
 
     fn step_and_observe(
@@ -78,10 +134,16 @@ impl Slot {
         dones: &mut [u8],
         cfg: &SimConfig,
     ) {
+        if !self.active {
+            return;
+        }
         let w = &mut self.world;
         w.step(actions);
         if let Some(m) = self.metrics.as_mut() {
             m.observe(w);
+        }
+        if self.tracking_threat {
+            self.threat.push(step_threat(w, &self.threat_cfg).c_t);
         }
         let e = w.events[0];
         self.collided |= e.collided_with.is_some();
@@ -180,22 +242,7 @@ impl VecEnv {
         } else {
             None
         };
-        let slots = (0..num_envs)
-            .map(|e| {
-                let s = hook(e);
-                Slot {
-                    world: World::new(cfg, &s.init),
-                    scratch: ObsScratch::default(),
-                    seed: s.seed,
-                    collided: false,
-                    off_road: false,
-                    goal: false,
-                    ended: false,
-                    zeroed: Vec::new(),
-                    metrics: None,
-                }
-            })
-            .collect();
+        let slots = (0..num_envs).map(|e| Slot::new(&cfg, &hook(e))).collect();
         let d = cfg.obs.dim();
         let n = num_envs * agents_per_env;
         let mut v = VecEnv {
@@ -279,8 +326,52 @@ impl VecEnv {
         }
     }
 
+    /// The threat weights used for tracked episodes from now on (default: ARCHITECTURE §5).
+    pub fn set_threat_config(&mut self, cfg: ThreatConfig) {
+        for s in &mut self.slots {
+            s.threat_cfg = cfg;
+        }
+    }
+
+    /// Is env `e` running an episode (not parked)?
+    pub fn is_active(&self, env_idx: usize) -> bool {
+        self.slots[env_idx].active
+    }
+
+    /// Start env `e` on a new episode now (typically a parked one), writing its observation.
+    pub fn start_env(&mut self, env_idx: usize, start: &EpisodeStart) {
+        let (a, d, cfg) = (self.agents_per_env, self.cfg.obs.dim(), self.cfg);
+        let slot = &mut self.slots[env_idx];
+        if self.tracking && slot.metrics.is_none() {
+            slot.metrics = Some(crate::metrics::MetricsTracker::new(&slot.world));
+        }
+        slot.start(start);
+        slot.observe(&mut self.obs[env_idx * a * d..(env_idx + 1) * a * d], &cfg);
+    }
+
+    /// Park env `e` now: it is not stepped until [`VecEnv::start_env`]; its episode is dropped
+    /// without a summary.
+    pub fn park(&mut self, env_idx: usize) {
+        let slot = &mut self.slots[env_idx];
+        slot.active = false;
+        slot.tracking_threat = false;
+        slot.threat.clear();
+    }
+
+    /// c_t (t = 0..T) of the episode of env `e` that ended at the last step, if it was started
+    /// with `track_threat`; empty otherwise. Valid until env `e`'s next episode ends.
+    pub fn finished_threat(&self, env_idx: usize) -> &[f32] {
+        &self.slots[env_idx].last_threat
+    }
+
     /// Step every env with `actions` (`[E][A]`), auto-resetting ended episodes via `hook`.
     pub fn step(&mut self, actions: &[u16], mut hook: impl FnMut(usize) -> EpisodeStart) {
+        self.step_with(actions, |e| Some(hook(e)))
+    }
+
+    /// Like [`VecEnv::step`], but `hook` may return `None`: the ended env is then parked (not
+    /// stepped, observations left as they are) until [`VecEnv::start_env`].
+    pub fn step_with(&mut self, actions: &[u16], mut hook: impl FnMut(usize) -> Option<EpisodeStart>) {
         let a = self.agents_per_env;
         let d = self.cfg.obs.dim();
         assert_eq!(actions.len(), self.slots.len() * a, "actions must be [num_envs][agents_per_env]");
@@ -315,8 +406,14 @@ impl VecEnv {
             let slot = &mut self.slots[e];
             self.terminated[e] = 0;
             self.truncated[e] = 0;
-            if !slot.ended {
+            if !slot.ended || !slot.active {
                 continue;
+            }
+            if slot.tracking_threat {
+                std::mem::swap(&mut slot.threat, &mut slot.last_threat);
+                slot.threat.clear();
+            } else {
+                slot.last_threat.clear();
             }
             let w = &slot.world;
             let truncated = w.truncated();
@@ -341,9 +438,16 @@ impl VecEnv {
                 let r = e * a * d..(e + 1) * a * d;
                 self.final_obs[r.clone()].copy_from_slice(&self.obs[r]);
             }
-            let next = hook(e);
-            slot.start(&next);
-            slot.observe(&mut self.obs[e * a * d..(e + 1) * a * d], &cfg);
+            match hook(e) {
+                Some(next) => {
+                    slot.start(&next);
+                    slot.observe(&mut self.obs[e * a * d..(e + 1) * a * d], &cfg);
+                }
+                None => {
+                    slot.active = false;
+                    slot.tracking_threat = false;
+                }
+            }
         }
     }
 }

@@ -47,7 +47,7 @@ fn step_allocates_nothing_after_warm_up() {
         let mut next = 0usize;
         let mut hook = |e: usize| {
             next += 1;
-            EpisodeStart { init: inits[(e * 7 + next) % inits.len()].clone(), seed: next as u64 }
+            EpisodeStart::new(inits[(e * 7 + next) % inits.len()].clone(), next as u64)
         };
         let mut venv = VecEnv::new(SimConfig::default(), 16, 1, threads, &mut hook).unwrap();
         let max_objects = inits.iter().map(|i| i.scene.objects.num_objects).max().unwrap_or(0);

@@ -16,7 +16,7 @@ fn run(cfg: SimConfig, threads: usize, agents: usize, steps: usize) -> Run {
     let mut next = 0usize;
     let mut hook = |e: usize| {
         next += 1;
-        EpisodeStart { init: inits[(e + next) % inits.len()].clone(), seed: next as u64 }
+        EpisodeStart::new(inits[(e + next) % inits.len()].clone(), next as u64)
     };
     let num_envs = 12;
     let mut venv = VecEnv::new(cfg, num_envs, agents, threads, &mut hook).unwrap();

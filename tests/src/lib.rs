@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-/// The directory holding `coordinator`, `learner` and `actor`, built (debug profile) on first
+/// The directory holding `coordinator`, `learner`, `actor` and `perturber`, built (debug profile) on first
 /// use with the same cargo that runs the tests.
 pub fn bin_dir() -> PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
@@ -15,7 +15,18 @@ pub fn bin_dir() -> PathBuf {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let status = std::process::Command::new(cargo)
             .current_dir(&root)
-            .args(["build", "--bins", "-p", "tpsp-coordinator", "-p", "tpsp-learner", "-p", "tpsp-actor"])
+            .args([
+                "build",
+                "--bins",
+                "-p",
+                "tpsp-coordinator",
+                "-p",
+                "tpsp-learner",
+                "-p",
+                "tpsp-actor",
+                "-p",
+                "tpsp-perturber",
+            ])
             .status();
         match status {
             Ok(s) if s.success() => {}

@@ -1,4 +1,4 @@
-//! `coordinator up` on the real binaries, with a small budget: versions advance, chunks carry
+//! `coordinator up` (full TPSP) on the real binaries, with a small budget: versions advance, chunks carry
 //! advancing policy versions, `metrics.csv` and the eval JSON are written, and an actor killed
 //! with SIGKILL mid-run is restarted while the run completes.
 
@@ -38,6 +38,12 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
             "learner.checkpoint_every=2",
             "--set",
             "coordinator.restart_window_s=600",
+            "--set",
+            "perturber.addr=127.0.0.1:0",
+            "--set",
+            "perturber.update_interval=1",
+            "--set",
+            "perturber.update_batch=16",
         ])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -59,11 +65,16 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     let deadline = Instant::now() + Duration::from_secs(600);
     let mut log = Vec::new();
     let mut actor_pid: Option<u32> = None;
+    let mut perturber_pid: Option<u32> = None;
     let mut killed = false;
+    let mut perturber_killed = false;
     loop {
         while let Ok(l) = rx.try_recv() {
             if let Some(rest) = l.strip_prefix("coordinator: started actor-0 (pid ") {
                 actor_pid = rest.trim_end_matches(')').parse().ok();
+            }
+            if let Some(rest) = l.strip_prefix("coordinator: started perturber-0 (pid ") {
+                perturber_pid = rest.trim_end_matches(')').parse().ok();
             }
             log.push(l);
         }
@@ -75,6 +86,12 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
             let st = Command::new("kill").args(["-9", &pid.to_string()]).status().expect("kill runs");
             assert!(st.success(), "kill -9 {pid}");
             killed = true;
+        }
+        if !perturber_killed && rows >= 4 {
+            let pid = perturber_pid.expect("the coordinator names perturber-0's pid");
+            let st = Command::new("kill").args(["-9", &pid.to_string()]).status().expect("kill runs");
+            assert!(st.success(), "kill -9 {pid}");
+            perturber_killed = true;
         }
         if let Ok(Some(status)) = child.try_wait() {
             while let Ok(l) = rx.recv_timeout(Duration::from_millis(200)) {
@@ -93,6 +110,15 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     assert!(text.contains("coordinator: actor-0 exited"), "the kill was not noticed:\n{text}");
     assert!(text.contains("coordinator: restarted actor-0"), "actor-0 was not restarted:\n{text}");
     assert!(text.contains("coordinator: finished"), "{text}");
+    assert!(perturber_killed, "the run ended before the perturber could be killed:\n{text}");
+    assert!(text.contains("coordinator: restarted perturber-0"), "the perturber was not restarted:\n{text}");
+
+    // TPSP is on by default: G_φ trained on paired reports, and B received candidates.
+    let batches = std::fs::read_to_string(run_dir.join("perturber.csv")).expect("perturber.csv");
+    let updates = batches.lines().skip(1).filter(|l| !l.trim().is_empty()).count();
+    assert!(updates >= 3, "G_φ updates in perturber.csv:\n{batches}");
+    let buffer = std::fs::read_to_string(run_dir.join("buffer.jsonl")).unwrap_or_default();
+    assert!(buffer.lines().count() >= 1, "buffer.jsonl has no entries");
 
     // At least 3 published versions, one metrics row each, versions increasing.
     let metrics = std::fs::read_to_string(run_dir.join("metrics.csv")).expect("metrics.csv");

@@ -1,17 +1,25 @@
 //! AdamW with global-norm gradient clipping, written out so its state (moments, step count) can
 //! be checkpointed and resumed — candle-nn's `AdamW` keeps its moments private.
+//!
+//! Shared by the learner (PPO on π_θ: AdamW, lr 3e-4) and the perturber (REINFORCE on G_φ:
+//! Adam, lr 1e-4, which is this optimizer with `weight_decay = 0`).
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Result, Tensor, Var};
 use std::collections::HashMap;
 
-/// AdamW hyper-parameters.
-#[derive(Clone, Copy, Debug)]
+/// AdamW hyper-parameters (decoupled weight decay, as `torch.optim.AdamW`).
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AdamWConfig {
+    /// Learning rate (default 3e-4).
     pub lr: f64,
+    /// First-moment decay β₁ (default 0.9).
     pub beta1: f64,
+    /// Second-moment decay β₂ (default 0.999).
     pub beta2: f64,
+    /// ε added to √v̂ (default 1e-8).
     pub eps: f64,
+    /// Decoupled weight decay per step, as a fraction of lr (default 0.0: plain Adam).
     pub weight_decay: f64,
 }
 
@@ -24,10 +32,12 @@ impl Default for AdamWConfig {
 /// AdamW over a fixed, named set of variables.
 #[derive(Debug)]
 pub struct AdamW {
+    /// Hyper-parameters (may be changed between steps, e.g. for a learning-rate schedule).
     pub cfg: AdamWConfig,
     vars: Vec<(String, Var)>,
     m: Vec<Var>,
     v: Vec<Var>,
+    /// Steps taken (drives the bias correction; saved with the state).
     pub step: u64,
 }
 
@@ -52,6 +62,7 @@ impl AdamW {
         Ok(AdamW { cfg, vars, m, v, step: 0 })
     }
 
+    /// The optimised variables, sorted by name.
     pub fn vars(&self) -> &[(String, Var)] {
         &self.vars
     }

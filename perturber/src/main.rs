@@ -1,0 +1,289 @@
+//! `perturber`: serves `tpsp.v1.Perturber`. It joins the coordinator (advertising its address,
+//! which actors learn from their heartbeats), keeps its own copy of π_θ̄ current by watching
+//! policy versions, samples z from G_φ, trains G_φ on the paired threat reports, pushes buffer
+//! candidates and its stats to the coordinator, and checkpoints G_φ in the run directory.
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use std::io::Write;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::net::TcpListener;
+use tonic::transport::Server;
+use tonic::transport::server::TcpIncoming;
+use tpsp_perturber::service::{BatchRecord, PerturberCore, PerturberService, ReportOutcome};
+use tpsp_proto::client::{CoordinatorClient, connect, fetch_policy};
+use tpsp_proto::config::RunConfig;
+use tpsp_proto::v1;
+use tpsp_proto::v1::perturber_server::PerturberServer;
+use tpsp_sim::source::SceneSource;
+
+#[derive(Parser, Debug)]
+#[command(name = "perturber", version, about = "TPSP perturber: G_φ, threat-guided REINFORCE, buffer candidates")]
+struct Args {
+    #[arg(long, default_value = "http://127.0.0.1:50061")]
+    coordinator: String,
+    #[arg(long, default_value = "perturber-0")]
+    name: String,
+    /// Listen address (default: the run config's perturber.addr; port 0 picks a free port).
+    #[arg(long)]
+    addr: Option<SocketAddr>,
+    /// Address actors should dial (default: http://<bound address>).
+    #[arg(long)]
+    advertise: Option<String>,
+    /// Run directory: G_φ checkpoints go to <run-dir>/checkpoints, batches to perturber.csv.
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+}
+
+fn main() -> std::process::ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false).init();
+    let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: tokio runtime: {e}");
+            return std::process::ExitCode::from(2);
+        }
+    };
+    match rt.block_on(run(Args::parse())) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
+const LATEST: &str = "perturber-latest.safetensors";
+
+async fn run(args: Args) -> Result<()> {
+    let mut client: CoordinatorClient = connect(&args.coordinator, Duration::from_secs(60)).await?;
+    // The config first (a throw-away join would add a member), so join after binding.
+    let probe = client
+        .join(v1::JoinRequest { role: v1::Role::Perturber as i32, name: args.name.clone(), ..Default::default() })
+        .await
+        .context("joining the coordinator")?
+        .into_inner();
+    let cfg = RunConfig::from_layers(&[&probe.config_toml], &[]).context("the coordinator's config")?;
+    let listen: SocketAddr = match args.addr {
+        Some(a) => a,
+        None => cfg.perturber.addr.parse().context("perturber.addr")?,
+    };
+    let listener = TcpListener::bind(listen).await.with_context(|| format!("binding {listen}"))?;
+    let bound = listener.local_addr()?;
+    let advertise = args.advertise.clone().unwrap_or_else(|| format!("http://{bound}"));
+    let join = client
+        .join(v1::JoinRequest {
+            role: v1::Role::Perturber as i32,
+            name: args.name.clone(),
+            advertise_addr: advertise.clone(),
+            ..Default::default()
+        })
+        .await
+        .context("joining the coordinator")?
+        .into_inner();
+    let worker_id = join.worker_id;
+    let source = Arc::new(SceneSource::parse(&cfg.run.scenes).context("run.scenes")?);
+    let mut core = PerturberCore::new(cfg.clone(), source).map_err(anyhow::Error::msg)?;
+    let ckpt_dir = args.run_dir.as_ref().map(|d| d.join("checkpoints"));
+    if let Some(dir) = &ckpt_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let latest = dir.join(LATEST);
+        if latest.exists() {
+            let bytes = std::fs::read(&latest).with_context(|| format!("reading {}", latest.display()))?;
+            match core.proposer_mut().trainer_mut().map(|t| t.load_checkpoint(&bytes)) {
+                Some(Ok(())) => tracing::info!("G_φ resumed from {}", latest.display()),
+                Some(Err(e)) => anyhow::bail!("{}: {e}", latest.display()),
+                None => {}
+            }
+        }
+    }
+    let mode = core.mode();
+    let core = Arc::new(Mutex::new(core));
+    tracing::info!(worker_id, %advertise, mode = mode.as_str(), "perturber joined");
+
+    // Heartbeats; stop when the coordinator says so.
+    let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
+    {
+        let mut hb = client.clone();
+        let lease = join.lease_ms;
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
+                match hb.heartbeat(v1::HeartbeatRequest { worker_id }).await {
+                    Ok(r) if r.get_ref().stop => {
+                        let _ = stop_tx.send(true);
+                        return;
+                    }
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!("heartbeat: {e}"),
+                }
+            }
+        });
+    }
+    // π_θ̄: the latest version, then every new one.
+    {
+        let core = core.clone();
+        let mut c = client.clone();
+        tokio::spawn(async move {
+            let mut after = 0u64;
+            loop {
+                let stream = c.watch_policy(v1::WatchPolicyRequest { after_version: after }).await;
+                let Ok(stream) = stream else {
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                    continue;
+                };
+                let mut stream = stream.into_inner();
+                while let Ok(Some(v)) = stream.message().await {
+                    if v.version <= after {
+                        continue;
+                    }
+                    match fetch_policy(&mut c, v.version).await {
+                        Ok((ver, bytes)) => {
+                            let core = core.clone();
+                            let env_steps = v.env_steps;
+                            let r = tokio::task::spawn_blocking(move || {
+                                core.lock().unwrap_or_else(|p| p.into_inner()).set_policy(ver, env_steps, &bytes)
+                            })
+                            .await;
+                            match r {
+                                Ok(Ok(())) => after = ver,
+                                Ok(Err(e)) => tracing::error!("policy version {ver} refused: {e}"),
+                                Err(e) => tracing::error!("policy task: {e}"),
+                            }
+                        }
+                        Err(e) => tracing::warn!("fetching version {}: {e}", v.version),
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        });
+    }
+    // Outcomes: perturber.csv rows, buffer candidates and stats to the coordinator, checkpoints.
+    let (out_tx, mut out_rx) = tokio::sync::mpsc::unbounded_channel::<ReportOutcome>();
+    let pusher = {
+        let core = core.clone();
+        let mut c = client.clone();
+        let run_dir = args.run_dir.clone();
+        let ckpt_every = cfg.perturber.checkpoint_every.max(1);
+        tokio::spawn(async move {
+            let mut csv = run_dir.as_ref().and_then(|d| open_csv(&d.join("perturber.csv")));
+            let mut tick = tokio::time::interval(Duration::from_secs(2));
+            loop {
+                let mut candidates = Vec::new();
+                tokio::select! {
+                    o = out_rx.recv() => match o {
+                        Some(o) => {
+                            for b in &o.batches {
+                                log_batch(b);
+                                if let Some(f) = csv.as_mut() {
+                                    let _ = f.write_all(b.csv().as_bytes());
+                                    let _ = f.flush();
+                                }
+                                if b.update.is_some() && b.batch % ckpt_every == 0 {
+                                    checkpoint(&core, run_dir.as_ref(), b.batch);
+                                }
+                            }
+                            candidates = o.candidates;
+                        }
+                        None => return,
+                    },
+                    _ = tick.tick() => {}
+                }
+                let stats = core.lock().unwrap_or_else(|p| p.into_inner()).take_stats();
+                let req = v1::PushBufferRequest { worker_id, candidates, stats: Some(stats) };
+                if let Err(e) = c.push_buffer(req).await {
+                    tracing::warn!("push_buffer: {e}");
+                }
+            }
+        })
+    };
+
+    let token = Some(cfg.coordinator.token.clone());
+    let svc = PerturberService::new(core.clone(), token, Some(out_tx));
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<PerturberServer<PerturberService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(tpsp_proto::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    eprintln!("perturber: mode {} serving on {bound}", mode.as_str());
+    Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(PerturberServer::new(svc).max_decoding_message_size(16 << 20))
+        .serve_with_incoming_shutdown(incoming, async move {
+            let _ = stop_rx.wait_for(|s| *s).await;
+        })
+        .await?;
+    pusher.abort();
+    let updates = core.lock().unwrap_or_else(|p| p.into_inner()).stats().updates;
+    checkpoint(&core, args.run_dir.as_ref(), updates);
+    tracing::info!(updates, "stopping");
+    Ok(())
+}
+
+fn open_csv(path: &std::path::Path) -> Option<std::fs::File> {
+    let new = !path.exists();
+    match std::fs::OpenOptions::new().create(true).append(true).open(path) {
+        Ok(mut f) => {
+            if new {
+                let _ = writeln!(f, "{}", BatchRecord::CSV_HEADER);
+            }
+            Some(f)
+        }
+        Err(e) => {
+            tracing::error!("cannot open {}: {e}", path.display());
+            None
+        }
+    }
+}
+
+fn log_batch(b: &BatchRecord) {
+    match &b.update {
+        Some(u) => tracing::info!(
+            batch = b.batch,
+            version = b.policy_version,
+            lambda = b.lambda,
+            "perturber/dxi_mean" = b.dxi_mean,
+            "perturber/dxi_std" = b.dxi_std,
+            "perturber/xi_per" = b.xi_per_mean,
+            "perturber/loss" = u.loss,
+            "perturber/entropy" = u.entropy,
+            "perturber/grad_norm" = u.grad_norm,
+            candidates = b.candidates,
+            "G_φ update"
+        ),
+        None => tracing::info!(
+            batch = b.batch,
+            version = b.policy_version,
+            lambda = b.lambda,
+            "perturber/dxi_mean" = b.dxi_mean,
+            "perturber/xi_per" = b.xi_per_mean,
+            candidates = b.candidates,
+            "scored batch (random mode: nothing to train)"
+        ),
+    }
+}
+
+/// Write `perturber-v<N>.safetensors` and `perturber-latest.safetensors` (network modes).
+fn checkpoint(core: &Mutex<PerturberCore>, run_dir: Option<&PathBuf>, n: u64) {
+    let Some(dir) = run_dir.map(|d| d.join("checkpoints")) else { return };
+    let bytes = core.lock().unwrap_or_else(|p| p.into_inner()).checkpoint();
+    let Some(bytes) = bytes else { return };
+    let result = bytes.map_err(anyhow::Error::msg).and_then(|b| {
+        let tmp = dir.join(".perturber-latest.tmp");
+        std::fs::write(dir.join(format!("perturber-v{n}.safetensors")), &b)?;
+        std::fs::write(&tmp, &b)?;
+        std::fs::rename(&tmp, dir.join(LATEST))?;
+        Ok(())
+    });
+    if let Err(e) = result {
+        tracing::error!("G_φ checkpoint {n}: {e:#}");
+    }
+}
