@@ -457,7 +457,14 @@ async fn stats(addr: String, watch: bool, json: bool) -> Result<()> {
                 "{}",
                 serde_json::json!({"run_id": s.run_id, "policy_version": s.policy_version, "env_steps": s.env_steps, "km": s.km, "sps": s.sps, "episodes": s.episodes,
                     "return": s.mean_return, "collision_rate": s.collision_rate, "off_road_rate": s.off_road_rate, "goal_rate": s.goal_rate,
-                    "nc": s.nc, "dac": s.dac, "ttc": s.ttc, "ep": s.ep, "elapsed_s": s.elapsed_s, "stopping": s.stopping, "workers": workers})
+                    "nc": s.nc, "dac": s.dac, "ttc": s.ttc, "ep": s.ep, "elapsed_s": s.elapsed_s, "stopping": s.stopping, "workers": workers,
+                    "buffer_size": s.buffer_size, "p_buffer": s.p_buffer, "buffer_xi_mean": s.buffer_xi_mean,
+                    "perturber": s.perturber.as_ref().map(|p| serde_json::json!({"mode": p.mode, "lambda": p.lambda, "updates": p.updates,
+                        "perturbations": p.perturbations, "reports": p.reports, "delta_xi_mean": p.delta_xi_mean, "delta_xi_std": p.delta_xi_std,
+                        "delta_xi_hist": p.delta_xi_hist, "xi_per_mean": p.xi_per_mean, "xi_org_mean": p.xi_org_mean,
+                        "infeasible_fraction": p.infeasible_fraction, "selected_types": {"vehicle": p.selected_types.first(),
+                        "pedestrian": p.selected_types.get(1), "cyclist": p.selected_types.get(2)}, "policy_version": p.policy_version,
+                        "loss": p.loss, "entropy": p.entropy}))})
             );
         } else {
             println!(
@@ -477,6 +484,27 @@ async fn stats(addr: String, watch: bool, json: bool) -> Result<()> {
                 s.ep,
                 s.workers.len()
             );
+            if let Some(p) = &s.perturber {
+                let t = |i: usize| p.selected_types.get(i).copied().unwrap_or(0);
+                println!(
+                    "  perturber {}  λ {:.3}  G_φ updates {}  |B| {} (mean ξ {:.3})  p_B {:.3}  Δξ {:+.4} ± {:.4}  ξ_per {:.4}  ξ_org {:.4}  infeasible {:.1}%  selected: vehicle {} pedestrian {} cyclist {}",
+                    p.mode,
+                    p.lambda,
+                    p.updates,
+                    s.buffer_size,
+                    s.buffer_xi_mean,
+                    s.p_buffer,
+                    p.delta_xi_mean,
+                    p.delta_xi_std,
+                    p.xi_per_mean,
+                    p.xi_org_mean,
+                    100.0 * p.infeasible_fraction,
+                    t(0),
+                    t(1),
+                    t(2)
+                );
+                println!("  Δξ histogram over [-1, 1]: {:?}", p.delta_xi_hist);
+            }
         }
         if !watch {
             return Ok(());

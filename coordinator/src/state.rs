@@ -165,11 +165,22 @@ impl Core {
     /// before anything is stored (the caller checked them); a failing log write is reported
     /// and the entries stay in memory.
     pub fn push_buffer(&mut self, entries: Vec<BufferEntry>, stats: Option<v1::PerturberStats>) -> u64 {
-        if let Some(s) = stats {
+        if let Some(mut s) = stats {
             let prev = self.perturber_stats.as_ref().map_or(0, |p| p.reports);
             // A restarted perturber counts from 0 again.
             let new = if s.reports >= prev { s.reports - prev } else { s.reports };
             self.pagg.add(&s, new);
+            // A push without new reports keeps showing the last window's figures.
+            if new == 0
+                && let Some(old) = &self.perturber_stats
+            {
+                s.delta_xi_mean = old.delta_xi_mean;
+                s.delta_xi_std = old.delta_xi_std;
+                s.xi_per_mean = old.xi_per_mean;
+                s.xi_org_mean = old.xi_org_mean;
+                s.infeasible_fraction = old.infeasible_fraction;
+                s.delta_xi_hist = old.delta_xi_hist.clone();
+            }
             self.perturber_stats = Some(s);
         }
         let Some(buf) = self.buffer.as_mut() else { return 0 };
@@ -384,5 +395,78 @@ impl Core {
         if v > 0 {
             self.close_version(v);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tpsp_sim::perturb::{EgoPerturbation, ObjectPerturbation};
+
+    fn core(budget: u64) -> Core {
+        let mut cfg = RunConfig::default();
+        cfg.run.env_steps = budget;
+        cfg.run.scenes = "gen:*@0..50".into();
+        cfg.perturber.enabled = true;
+        let source = Arc::new(SceneSource::parse(&cfg.run.scenes).unwrap());
+        let mut c = Core::new(cfg, "t".into(), source, None);
+        c.attach_buffer(SceneBuffer::new(4), None);
+        c
+    }
+
+    fn entry(i: u64, xi: f32) -> BufferEntry {
+        let z = tpsp_sim::Perturbation::new(
+            &[ObjectPerturbation { obj: 1, dv: 0.1 * i as f32, dt_s: 0.0 }],
+            EgoPerturbation::default(),
+        )
+        .unwrap();
+        BufferEntry { scene_id: format!("gen/merge/{i}"), scene_index: i, z, xi_per: xi, dxi: 0.1, version: 1 }
+    }
+
+    #[test]
+    fn the_sampler_mixes_b_in_with_p_b() {
+        let mut c = core(1000);
+        assert_eq!(c.push_buffer(vec![entry(3, 0.5), entry(7, 0.6)], None), 2);
+        // p_B = 0 at the start: everything from D.
+        let s = c.sample(200).unwrap();
+        assert!(s.iter().all(|a| a.base.is_none()));
+        // Half-way through the budget p_B = 0.25; at the end 0.5.
+        c.env_steps = 1000;
+        assert_eq!(c.p_buffer(), 0.5);
+        let s = c.sample(2000).unwrap();
+        let from_b: Vec<_> = s.iter().filter(|a| a.base.is_some()).collect();
+        assert!((850..1150).contains(&from_b.len()), "{} of 2000 from B", from_b.len());
+        assert!(from_b.iter().all(|a| a.scene_index == 3 || a.scene_index == 7));
+        assert!(from_b.iter().any(|a| a.scene_index == 3) && from_b.iter().any(|a| a.scene_index == 7));
+        let with_z = from_b.iter().find(|a| a.scene_index == 7).unwrap();
+        let z = tpsp_proto::convert::perturbation_from_proto(with_z.base.as_ref().unwrap()).unwrap();
+        assert_eq!(z, entry(7, 0.6).z);
+        // Capacity 4: the lowest ξ goes first.
+        c.push_buffer(vec![entry(1, 0.9), entry(2, 0.8), entry(4, 0.7)], None);
+        let ids: Vec<u64> = c.buffer.as_ref().unwrap().iter_by_rank().map(|e| e.scene_index).collect();
+        assert_eq!(ids, vec![7, 4, 2, 1]);
+    }
+
+    #[test]
+    fn perturber_stats_aggregate_per_version() {
+        let mut c = core(1000);
+        let stats = |reports: u64, dxi: f64| v1::PerturberStats {
+            reports,
+            delta_xi_mean: dxi,
+            xi_per_mean: 0.4,
+            xi_org_mean: 0.4 - dxi,
+            lambda: 0.3,
+            ..Default::default()
+        };
+        c.push_buffer(vec![], Some(stats(10, 0.1)));
+        c.push_buffer(vec![], Some(stats(40, 0.2)));
+        let row = c.perturber_row().unwrap();
+        // 10 reports at 0.1 and 30 at 0.2.
+        assert!((row.delta_xi - 0.175).abs() < 1e-9, "{row:?}");
+        // E[Δξ²] = (10·0.01 + 30·0.04) / 40; std = √(E[Δξ²] − 0.175²) = 0.0433.
+        assert!((row.delta_xi_std - 0.043_301).abs() < 1e-5, "{row:?}");
+        // A push without new reports keeps the last figures on show.
+        c.push_buffer(vec![], Some(stats(40, 0.0)));
+        assert_eq!(c.stats().perturber.unwrap().delta_xi_mean, 0.2);
     }
 }

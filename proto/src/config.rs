@@ -92,6 +92,9 @@ pub struct LearnerSection {
     pub checkpoint_every: u64,
     /// Keep the policy frozen (no updates; versions still advance) (default false).
     pub frozen: bool,
+    /// Start a fresh run from this policy snapshot's weights instead of a random init
+    /// (default empty: random init from the run seed).
+    pub init_policy: String,
     /// Learner compute threads (default 2).
     pub threads: u32,
 }
@@ -113,6 +116,7 @@ impl Default for LearnerSection {
             max_policy_lag: 1,
             checkpoint_every: 10,
             frozen: false,
+            init_policy: String::new(),
             threads: 2,
         }
     }

@@ -1,0 +1,121 @@
+# TPSP on one host, one container per role (ARCHITECTURE §1): the coordinator serves only
+# (`up --serve-only`) and the orchestrator, here compose, starts and restarts the workers.
+#
+#   deploy/build-images.sh                                   # tpsp:local, FROM scratch
+#   docker-compose -f deploy/docker-compose.yml up           # or: docker compose -f … up
+#   docker-compose -f deploy/docker-compose.yml down -v
+#
+# Variables: TPSP_RUN (run directory name under runs/, default compose_smoke; a run directory
+# that already holds metrics.csv is refused, so pick a new name or remove it), TPSP_CONFIG
+# (a file in deploy/configs/, default compose_smoke.toml), TPSP_PORT (host port published for
+# `coordinator stats --addr http://127.0.0.1:50071`, default 50071
+# so that it does not clash with a local `coordinator up` on 50061; bound to 127.0.0.1).
+#
+# Shared memory: the learner and the actors exchange trajectory chunks over iceoryx2, which
+# needs two things shared between their containers:
+#   * /dev/shm (the iox2_* segments): the learner's IPC namespace is `shareable` and the
+#     actors join it with `ipc: service:learner`, which also gives them its /dev/shm;
+#     shm_size must hold every actor's preallocated samples (about 7 chunks each: ~15 MB at
+#     this smoke config, ~120 MB at the single_host preset).
+#   * /tmp/iceoryx2 (node liveness file locks, service and node descriptions): the tmpfs
+#     volume `iox2`, mounted in the learner and every actor.
+# The coordinator and the perturber talk gRPC only and need neither.
+
+x-worker: &worker
+  image: tpsp:local
+  init: true
+  restart: on-failure
+  networks: [tpsp]
+  depends_on: [coordinator]
+  environment:
+    RUST_LOG: "${RUST_LOG:-info}"
+
+services:
+  coordinator:
+    image: tpsp:local
+    init: true
+    # A restarted coordinator would find metrics.csv in its run directory and refuse to start
+    # (it holds the run's state in memory; `--resume` is the way to continue), so compose does
+    # not restart it. It stops on SIGINT (Ctrl-C), which it handles gracefully.
+    restart: "no"
+    stop_signal: SIGINT
+    stop_grace_period: 60s
+    command:
+      - coordinator
+      - up
+      - --serve-only
+      - --addr
+      - 0.0.0.0:50061
+      - --config
+      - /configs/${TPSP_CONFIG:-compose_smoke.toml}
+      - --run-dir
+      - /runs/${TPSP_RUN:-compose_smoke}
+    volumes:
+      - ./configs:/configs:ro
+      - ../runs:/runs
+    ports:
+      - "127.0.0.1:${TPSP_PORT:-50071}:50061"
+    networks: [tpsp]
+
+  learner:
+    <<: *worker
+    # Owns the IPC namespace (and so /dev/shm) that the actors join.
+    ipc: shareable
+    shm_size: "1gb"
+    command:
+      - learner
+      - --coordinator
+      - http://coordinator:50061
+      - --name
+      - learner-0
+      - --run-dir
+      - /runs/${TPSP_RUN:-compose_smoke}
+    volumes:
+      - ../runs:/runs
+      - iox2:/tmp/iceoryx2
+
+  perturber:
+    <<: *worker
+    command:
+      - perturber
+      - --coordinator
+      - http://coordinator:50061
+      - --name
+      - perturber-0
+      - --addr
+      - 0.0.0.0:50062
+      # What the coordinator hands the actors in their heartbeats: a name they can resolve.
+      - --advertise
+      - http://perturber:50062
+      - --run-dir
+      - /runs/${TPSP_RUN:-compose_smoke}
+    volumes:
+      - ../runs:/runs
+
+  actor-0:
+    <<: *worker
+    ipc: "service:learner"
+    depends_on: [coordinator, learner]
+    command: [actor, run, --coordinator, "http://coordinator:50061", --name, actor-0, --id, "0"]
+    volumes:
+      - iox2:/tmp/iceoryx2
+
+  actor-1:
+    <<: *worker
+    ipc: "service:learner"
+    depends_on: [coordinator, learner]
+    command: [actor, run, --coordinator, "http://coordinator:50061", --name, actor-1, --id, "1"]
+    volumes:
+      - iox2:/tmp/iceoryx2
+
+networks:
+  tpsp: {}
+
+volumes:
+  # iceoryx2's root path, shared by the learner and the actors; tmpfs like /dev/shm.
+  iox2:
+    driver: local
+    driver_opts:
+      type: tmpfs
+      device: tmpfs
+      o: "size=64m,mode=1777"
