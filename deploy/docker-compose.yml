@@ -20,11 +20,21 @@
 #   * /tmp/iceoryx2 (node liveness file locks, service and node descriptions): the tmpfs
 #     volume `iox2`, mounted in the learner and every actor.
 # The coordinator and the perturber talk gRPC only and need neither.
+#
+# Known behaviour at the end of a run (coordinator/src/main.rs, --serve-only; see
+# deploy/README.md): when run.env_steps is reached the coordinator closes its listener at once,
+# so workers that miss the stop in their next heartbeat exit with "connection refused" and are
+# restarted (they then fail to connect for 60 s, and again); and it waits for the perturber's
+# open WatchPolicy stream before it writes plots and runs the evaluation. `down` stops the
+# workers first, which lets the coordinator finish; so: wait for "step budget reached", then
+# `down`.
 
 x-worker: &worker
   image: tpsp:local
   init: true
   restart: on-failure
+  # SIGINT (the image's STOPSIGNAL) lets the learner write its last checkpoint.
+  stop_grace_period: 30s
   networks: [tpsp]
   depends_on: [coordinator]
   environment:

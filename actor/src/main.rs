@@ -191,7 +191,7 @@ fn run(args: Args) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     let (ctl_tx, ctl_rx) = mpsc::channel::<Control>();
     let prefetch = (a.scene_prefetch as usize).max(1);
-    let (scene_tx, mut scene_rx) = tokio::sync::mpsc::channel::<(Planned, String)>(prefetch * 4);
+    let (scene_tx, mut scene_rx) = tokio::sync::mpsc::channel::<(Planned, String)>(prefetch * 2);
     let (report_tx, mut report_rx) = tokio::sync::mpsc::unbounded_channel::<(Vec<v1::EpisodeSummary>, u64)>();
     let (threat_tx, mut threat_rx) = tokio::sync::mpsc::unbounded_channel::<Vec<v1::ThreatReport>>();
     // The policy version the sim loop collects with, and the perturber's address (from heartbeats).

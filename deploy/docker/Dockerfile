@@ -29,6 +29,12 @@ ENV PATH=/usr/local/bin \
 USER 0:0
 WORKDIR /runs
 
+# SIGINT is what every role stops on gracefully: the coordinator handles only SIGINT (final
+# metrics row and plots), the learner and the actors handle SIGINT and SIGTERM (iceoryx2),
+# and the perturber has no handler (terminated by either, unless it is PID 1: use --init).
+# docker stop, compose and containerd/CRI-O send the image's STOPSIGNAL.
+STOPSIGNAL SIGINT
+
 # Ports: coordinator gRPC 50061, perturber gRPC 50062.
 EXPOSE 50061 50062
 

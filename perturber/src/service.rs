@@ -40,7 +40,8 @@ struct Pending {
     /// As applied: the stored z composed with the new one.
     z: Perturbation,
     policy_version: u64,
-    /// G_φ updates done when it was drawn: only reports from the current G_φ train it.
+    /// G_φ updates done when it was drawn: reports more than `perturber.max_generation_lag`
+    /// updates old do not train it.
     generation: u64,
 }
 
@@ -127,7 +128,8 @@ pub struct ReportOutcome {
     pub accepted: u64,
     pub batches: Vec<BatchRecord>,
     pub candidates: Vec<v1::BufferCandidate>,
-    /// Reports of perturbations drawn by an earlier G_φ: scored for stats, not trained on.
+    /// Reports of perturbations drawn by a G_φ more than `max_generation_lag` updates old:
+    /// scored for stats, not trained on.
     pub stale: u64,
 }
 
@@ -393,7 +395,7 @@ impl PerturberCore {
             self.window.add(xi_per, xi_org, dxi, r.infeasible);
             self.reports += 1;
             out.accepted += 1;
-            if p.generation == generation {
+            if generation - p.generation.min(generation) <= self.cfg.perturber.max_generation_lag {
                 self.batch.push(Scored { p, xi_per, dxi });
             } else {
                 out.stale += 1;

@@ -167,6 +167,10 @@ pub struct PerturberSection {
     pub update_interval: u64,
     /// Paired reports that make one G_φ update batch (default 128).
     pub update_batch: u32,
+    /// Reports of z drawn by a G_φ at most this many updates old still train it; older ones
+    /// only count in the stats. Actors prefetch scenes, so a z is a few updates old by the time
+    /// its pair ends (default 8).
+    pub max_generation_lag: u64,
     /// Adam learning rate of G_φ (default 1e-4).
     pub lr: f64,
     /// Entropy coefficient c_ent (default 0.01).
@@ -195,6 +199,7 @@ impl Default for PerturberSection {
             addr: "127.0.0.1:50062".into(),
             update_interval: 4,
             update_batch: 128,
+            max_generation_lag: 8,
             lr: 1e-4,
             ent_coef: 0.01,
             max_grad_norm: 0.5,

@@ -6,6 +6,7 @@
 
 use crate::map::{CELL_M, RoadMap};
 use crate::math::{Obb, obb_segment_distance};
+use crate::scene::RoadType;
 
 /// Does the box touch any road-edge segment?
 pub fn touches_edge(map: &RoadMap, obb: &Obb) -> bool {
@@ -27,6 +28,78 @@ pub fn touches_edge(map: &RoadMap, obb: &Obb) -> bool {
         }
     }
     false
+}
+
+/// Radii (m) of the search for the nearest lane centreline in [`outside_drivable`]; a point with
+/// no lane centreline within the last one is outside.
+const LANE_SEARCH_RADII_M: [f32; 4] = [10.0, 20.0, 40.0, 80.0];
+
+/// Is the point outside the drivable area? Our maps carry road edges and lane centrelines but
+/// no drivable polygons, so a point is outside when the straight line from it to the nearest
+/// point of a lane centreline crosses a road edge, or when no lane centreline lies within 80 m.
+/// A map without lane centrelines has no inside to tell from: no point is outside then.
+pub fn outside_drivable(map: &RoadMap, p: [f32; 2]) -> bool {
+    let seg = &map.segments;
+    let g = &map.segment_grid;
+    // Nearest lane-centreline point. Segments are binned by centre and are at most
+    // MAX_SEGMENT_LEN_M long, so a search square of half side r is exact once the best
+    // distance is within r − MAX_SEGMENT_LEN_M / 2.
+    let mut best: Option<(f32, [f32; 2])> = None;
+    for r in LANE_SEARCH_RADII_M {
+        let (x0, y0, x1, y1) = g.cell_range(&[p[0] - r, p[1] - r, p[0] + r, p[1] + r]);
+        for cy in y0..=y1 {
+            for cx in x0..=x1 {
+                for &i in g.cell(cx, cy) {
+                    let i = i as usize;
+                    if seg.kind[i] != RoadType::Lane {
+                        continue;
+                    }
+                    let (a, b) = seg.ends(i);
+                    let q = closest_point_on_segment(p, a, b);
+                    let d = (q[0] - p[0]).hypot(q[1] - p[1]);
+                    if best.is_none_or(|(bd, _)| d < bd) {
+                        best = Some((d, q));
+                    }
+                }
+            }
+        }
+        if best.is_some_and(|(d, _)| d <= r - 0.5 * crate::map::MAX_SEGMENT_LEN_M) {
+            break;
+        }
+    }
+    let Some((_, q)) = best else {
+        // No lane near: outside, unless the map has no lane centrelines at all.
+        return seg.kind.contains(&RoadType::Lane);
+    };
+    // Does the sight line p–q cross a road edge?
+    let e = &map.edge_grid;
+    let (x0, y0, x1, y1) = e.cell_range(&[p[0].min(q[0]), p[1].min(q[1]), p[0].max(q[0]), p[1].max(q[1])]);
+    for cy in y0..=y1 {
+        for cx in x0..=x1 {
+            for &k in e.cell(cx, cy) {
+                let (a, b) = map.edges[k as usize];
+                if segments_cross(p, q, a, b) {
+                    return true;
+                }
+            }
+        }
+    }
+    false
+}
+
+#[inline]
+fn closest_point_on_segment(p: [f32; 2], a: [f32; 2], b: [f32; 2]) -> [f32; 2] {
+    let (abx, aby) = (b[0] - a[0], b[1] - a[1]);
+    let len2 = abx * abx + aby * aby;
+    let t = if len2 > 0.0 { (((p[0] - a[0]) * abx + (p[1] - a[1]) * aby) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    [a[0] + t * abx, a[1] + t * aby]
+}
+
+/// Do the segments p–q and a–b cross (properly: each strictly separates the other's ends)?
+#[inline]
+fn segments_cross(p: [f32; 2], q: [f32; 2], a: [f32; 2], b: [f32; 2]) -> bool {
+    let orient = |u: [f32; 2], v: [f32; 2], w: [f32; 2]| (v[0] - u[0]) * (w[1] - u[1]) - (v[1] - u[1]) * (w[0] - u[0]);
+    orient(a, b, p) * orient(a, b, q) < 0.0 && orient(p, q, a) * orient(p, q, b) < 0.0
 }
 
 /// Distance from the box to the nearest road edge, searched within `max_m` (returns `max_m`
@@ -138,5 +211,48 @@ impl DynamicGrid {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testkit::{Car, compile, straight_road};
+
+    #[test]
+    fn outside_drivable_is_beyond_a_road_edge() {
+        // Road edges at y = ±5.5, one lane centreline at y = 0.
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5));
+        let map = &scene.map;
+        // Scene coordinates are centred; the road's centre line is the ego's y.
+        let (x, y) = (scene.objects.x[0], scene.objects.y[0]);
+        for dy in [0.0, 2.0, -4.0, 5.4, -5.4] {
+            assert!(!outside_drivable(map, [x + 30.0, y + dy]), "dy {dy} is on the road");
+        }
+        for dy in [5.6, -6.0, 9.0, -30.0, 70.0, 200.0] {
+            assert!(outside_drivable(map, [x + 30.0, y + dy]), "dy {dy} is off the road");
+        }
+    }
+
+    #[test]
+    fn off_road_lasts_while_the_agent_is_beyond_the_edge() {
+        use crate::perturb::{Perturbation, apply};
+        use crate::world::World;
+        use crate::world::dynamics::encode_action;
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5));
+        let mut w = World::new(crate::SimConfig::default(), &apply(&scene, &Perturbation::ZERO).unwrap());
+        let y0 = w.y[0];
+        // Steer left for 6 steps (≈ 0.75 rad of heading), then straight: the ego crosses the
+        // edge at y = +5.5 and drives on beyond it.
+        let mut flags = Vec::new();
+        while !w.is_over() {
+            let steer = if w.step_idx < 6 { 0.3 } else { 0.0 };
+            w.step(&[encode_action(0.0, steer)]);
+            flags.push((w.y[0] - y0, w.events[0].off_road));
+        }
+        let first = flags.iter().position(|f| f.1).expect("the ego leaves the road");
+        assert!(flags[first..].iter().all(|f| f.1), "off-road from the first contact on: {flags:?}");
+        assert!(flags.last().unwrap().0 > 20.0, "{flags:?}");
+        assert!((w.episode_return[0] - (flags.len() - first) as f32 * -0.75).abs() < 1e-3);
     }
 }

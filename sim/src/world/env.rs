@@ -5,7 +5,7 @@
 //! others, then detects collisions, off-road and goals and pays the reward (paper Appendix A).
 //! After warm-up neither allocates: buffers only grow to the largest scene seen.
 
-use super::collision::{DynamicGrid, touches_edge};
+use super::collision::{DynamicGrid, outside_drivable, touches_edge};
 use super::dynamics::{KinState, bicycle_step, decode_action};
 use super::replay::replay;
 use crate::config::{Control, SimConfig};
@@ -29,7 +29,8 @@ pub const NOT_AGENT: u32 = u32::MAX;
 pub struct StepEvents {
     /// Index of the object collided with (vehicle → d_veh, pedestrian/cyclist → d_obj).
     pub collided_with: Option<u32>,
-    /// The agent's box touches a road edge (d_off).
+    /// The agent's box touches a road edge, or its centre is beyond one (outside the drivable
+    /// area, see [`outside_drivable`]) (d_off).
     pub off_road: bool,
     /// The goal was reached (d_goal).
     pub goal: bool,
@@ -74,6 +75,9 @@ pub struct World {
     pub events: Vec<StepEvents>,
     pub reward: Vec<f32>,
     pub episode_return: Vec<f32>,
+    /// Per agent: off-road at the last step (only such an agent can be beyond a road edge
+    /// without touching one, so only it needs the drivable-area test).
+    was_off_road: Vec<bool>,
     grid: DynamicGrid,
     max_radius: f32,
 }
@@ -102,6 +106,7 @@ impl World {
             events: Vec::new(),
             reward: Vec::new(),
             episode_return: Vec::new(),
+            was_off_road: Vec::new(),
             grid: DynamicGrid::default(),
             max_radius: 0.0,
         };
@@ -146,7 +151,7 @@ impl World {
         for v in self.f32_columns() {
             v.reserve(num_objects.saturating_sub(v.len()));
         }
-        for v in [&mut self.present, &mut self.ego_ignore, &mut self.expert, &mut self.done] {
+        for v in [&mut self.present, &mut self.ego_ignore, &mut self.expert, &mut self.done, &mut self.was_off_road] {
             v.reserve(num_objects.saturating_sub(v.len()));
         }
         self.agent_of.reserve(num_objects.saturating_sub(self.agent_of.len()));
@@ -224,6 +229,8 @@ impl World {
         self.reward.resize(na, 0.0);
         self.episode_return.clear();
         self.episode_return.resize(na, 0.0);
+        self.was_off_road.clear();
+        self.was_off_road.resize(na, false);
         for a in 1..na {
             if !self.present[self.agents[a] as usize] {
                 self.done[a] = true;
@@ -381,7 +388,12 @@ impl World {
                     test(i);
                 }
             }
-            let off_road = touches_edge(&scene.map, &self.obb(j, false));
+            // Off-road: the box touches a road edge, or the agent is beyond one. Getting beyond
+            // an edge means touching it first, so the drivable-area test runs only for agents
+            // that were off-road at the last step (it ends their off-road run once they are back).
+            let off_road = touches_edge(&scene.map, &self.obb(j, false))
+                || (self.was_off_road[a] && outside_drivable(&scene.map, [self.x[j], self.y[j]]));
+            self.was_off_road[a] = off_road;
             let (gx, gy) = (o.goal_x[j] - self.x[j], o.goal_y[j] - self.y[j]);
             let goal = hit.is_none() && gx * gx + gy * gy < self.cfg.goal_radius_m * self.cfg.goal_radius_m;
             let mut r = 0.0;

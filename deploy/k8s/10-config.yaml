@@ -1,0 +1,41 @@
+# The run config every role reads: the coordinator loads it (--config) and hands it to every
+# worker in its Join reply, so only the coordinator mounts it. Keys: proto/src/config.rs.
+# A config file is layered over the built-in defaults only, so the TPSP settings of
+# configs/tpsp.toml are repeated here.
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: tpsp-config
+  namespace: tpsp
+  labels:
+    app.kubernetes.io/part-of: tpsp
+data:
+  cluster.toml: |
+    # Paper batch: 16 actors × 200 envs × 64-step chunks = 204,800 steps (preset cluster_16gpu).
+    preset = "cluster_16gpu"
+
+    [run]
+    name = "tpsp_cluster"
+    scenes = "gen:*@0..10000"
+    env_steps = 100000000
+
+    [coordinator]
+    addr = "0.0.0.0:50061"
+
+    [perturber]
+    enabled = true
+    mode = "tpsp"
+    addr = "0.0.0.0:50062"
+    update_interval = 4
+    update_batch = 128
+    lr = 1e-4
+    ent_coef = 0.01
+    max_grad_norm = 0.5
+    lambda_start = 0.2
+    lambda_end = 1.0
+
+    [buffer]
+    capacity = 10000
+    p_start = 0.0
+    p_end = 0.5
+    top_fraction = 0.25

@@ -1,0 +1,53 @@
+# The perturber (G_φ): gRPC only, no shared memory. It advertises the Service name, which the
+# coordinator hands to every actor in its heartbeats.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: tpsp-perturber
+  namespace: tpsp
+  labels: {app.kubernetes.io/name: tpsp-perturber, app.kubernetes.io/part-of: tpsp}
+spec:
+  replicas: 1
+  strategy: {type: Recreate}
+  selector:
+    matchLabels: {app.kubernetes.io/name: tpsp-perturber}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: tpsp-perturber, app.kubernetes.io/part-of: tpsp}
+    spec:
+      # The perturber installs no signal handler; as PID 1 it would ignore SIGINT/SIGTERM until
+      # the grace period ends. With a shared process namespace the pause container is PID 1.
+      shareProcessNamespace: true
+      nodeSelector: {tpsp.io/node: "0"}
+      containers:
+        - name: perturber
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [perturber, --coordinator, "http://tpsp-coordinator:50061", --name, perturber-0,
+                 --addr, "0.0.0.0:50062", --advertise, "http://tpsp-perturber:50062",
+                 --run-dir, /runs/tpsp_cluster]
+          env:
+            - {name: RUST_LOG, value: info}
+          ports:
+            - {name: grpc, containerPort: 50062}
+          readinessProbe:
+            grpc: {port: 50062}
+            periodSeconds: 5
+          resources:
+            requests: {cpu: "2", memory: 2Gi}
+          volumeMounts:
+            - {name: runs, mountPath: /runs}
+      volumes:
+        - name: runs
+          persistentVolumeClaim: {claimName: tpsp-runs}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: tpsp-perturber
+  namespace: tpsp
+  labels: {app.kubernetes.io/name: tpsp-perturber, app.kubernetes.io/part-of: tpsp}
+spec:
+  selector: {app.kubernetes.io/name: tpsp-perturber}
+  ports:
+    - {name: grpc, port: 50062, targetPort: grpc, appProtocol: grpc}

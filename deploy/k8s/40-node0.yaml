@@ -1,0 +1,148 @@
+# Node 0 of 2 (ARCHITECTURE §11): one pod holding the learner and actors 0–7, one per GPU, which
+# hand it trajectory chunks over iceoryx2 in the pod's shared memory (the emptyDir volumes at
+# /dev/shm and /tmp/iceoryx2, mounted in every container). Label the node first:
+#   kubectl label node <node-0> tpsp.io/node=0
+# The coordinator and the perturber (their own Deployments) are placed on this node too.
+#
+# What the image does today: actors and the learner run on CPU (candle's `cuda` feature is not
+# built), so `nvidia.com/gpu: 1` only reserves a GPU per actor for the planned CUDA build;
+# remove the limits to run on a CPU-only cluster. Kubelet restarts a container that exits, with
+# backoff, inside the same pod, so shared memory survives a worker restart.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: tpsp-node0
+  namespace: tpsp
+  labels: {app.kubernetes.io/name: tpsp-node0, app.kubernetes.io/part-of: tpsp}
+spec:
+  replicas: 1
+  # Never two pods of one node at once: they would share neither memory nor actor ids.
+  strategy: {type: Recreate}
+  selector:
+    matchLabels: {app.kubernetes.io/name: tpsp-node0}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: tpsp-node0, app.kubernetes.io/part-of: tpsp}
+    spec:
+      nodeSelector: {tpsp.io/node: "0"}
+      terminationGracePeriodSeconds: 60
+      containers:
+        - name: learner
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [learner, --coordinator, "http://tpsp-coordinator:50061", --name, learner-0,
+                    --run-dir, /runs/tpsp_cluster]
+          env:
+            - {name: RUST_LOG, value: info}
+          resources:
+            requests: {cpu: "8", memory: 16Gi}
+          volumeMounts:
+            - {name: dshm, mountPath: /dev/shm}
+            - {name: iox2, mountPath: /tmp/iceoryx2}
+            - {name: runs, mountPath: /runs}
+        - name: actor-0
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-0, --id, "0"]
+          env:
+            - {name: RUST_LOG, value: info}
+          resources:
+            requests: {cpu: "2", memory: 2Gi}
+            limits: {nvidia.com/gpu: 1}
+          volumeMounts:
+            - {name: dshm, mountPath: /dev/shm}
+            - {name: iox2, mountPath: /tmp/iceoryx2}
+        - name: actor-1
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-1, --id, "1"]
+          env:
+            - {name: RUST_LOG, value: info}
+          resources:
+            requests: {cpu: "2", memory: 2Gi}
+            limits: {nvidia.com/gpu: 1}
+          volumeMounts:
+            - {name: dshm, mountPath: /dev/shm}
+            - {name: iox2, mountPath: /tmp/iceoryx2}
+        - name: actor-2
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-2, --id, "2"]
+          env:
+            - {name: RUST_LOG, value: info}
+          resources:
+            requests: {cpu: "2", memory: 2Gi}
+            limits: {nvidia.com/gpu: 1}
+          volumeMounts:
+            - {name: dshm, mountPath: /dev/shm}
+            - {name: iox2, mountPath: /tmp/iceoryx2}
+        - name: actor-3
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-3, --id, "3"]
+          env:
+            - {name: RUST_LOG, value: info}
+          resources:
+            requests: {cpu: "2", memory: 2Gi}
+            limits: {nvidia.com/gpu: 1}
+          volumeMounts:
+            - {name: dshm, mountPath: /dev/shm}
+            - {name: iox2, mountPath: /tmp/iceoryx2}
+        - name: actor-4
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-4, --id, "4"]
+          env:
+            - {name: RUST_LOG, value: info}
+          resources:
+            requests: {cpu: "2", memory: 2Gi}
+            limits: {nvidia.com/gpu: 1}
+          volumeMounts:
+            - {name: dshm, mountPath: /dev/shm}
+            - {name: iox2, mountPath: /tmp/iceoryx2}
+        - name: actor-5
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-5, --id, "5"]
+          env:
+            - {name: RUST_LOG, value: info}
+          resources:
+            requests: {cpu: "2", memory: 2Gi}
+            limits: {nvidia.com/gpu: 1}
+          volumeMounts:
+            - {name: dshm, mountPath: /dev/shm}
+            - {name: iox2, mountPath: /tmp/iceoryx2}
+        - name: actor-6
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-6, --id, "6"]
+          env:
+            - {name: RUST_LOG, value: info}
+          resources:
+            requests: {cpu: "2", memory: 2Gi}
+            limits: {nvidia.com/gpu: 1}
+          volumeMounts:
+            - {name: dshm, mountPath: /dev/shm}
+            - {name: iox2, mountPath: /tmp/iceoryx2}
+        - name: actor-7
+          image: tpsp:local
+          imagePullPolicy: Never
+          command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-7, --id, "7"]
+          env:
+            - {name: RUST_LOG, value: info}
+          resources:
+            requests: {cpu: "2", memory: 2Gi}
+            limits: {nvidia.com/gpu: 1}
+          volumeMounts:
+            - {name: dshm, mountPath: /dev/shm}
+            - {name: iox2, mountPath: /tmp/iceoryx2}
+      volumes:
+        # /dev/shm for iceoryx2's segments, shared by every container of this pod. Each actor
+        # preallocates ~7 chunks of (65·200·998·4 B ≈ 52 MB) at cluster_16gpu: ~2.9 GB for 8.
+        - name: dshm
+          emptyDir: {medium: Memory, sizeLimit: 8Gi}
+        # iceoryx2's root path (node liveness file locks, service and node descriptions).
+        - name: iox2
+          emptyDir: {medium: Memory, sizeLimit: 64Mi}
+        - name: runs
+          persistentVolumeClaim: {claimName: tpsp-runs}
