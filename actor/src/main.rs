@@ -233,34 +233,11 @@ fn run(args: Args) -> Result<()> {
                         }
                     });
                 }
-                let mut watch_client = client.clone();
                 let ctl = ctl_tx.clone();
-                tokio::spawn(async move {
-                    let mut after = version;
-                    loop {
-                        let stream = watch_client.watch_policy(v1::WatchPolicyRequest { after_version: after }).await;
-                        let Ok(stream) = stream else {
-                            tokio::time::sleep(Duration::from_secs(1)).await;
-                            continue;
-                        };
-                        let mut stream = stream.into_inner();
-                        while let Ok(Some(v)) = stream.message().await {
-                            if v.version <= after {
-                                continue;
-                            }
-                            match fetch_policy(&mut watch_client, v.version).await {
-                                Ok((ver, bytes)) => {
-                                    after = ver;
-                                    if ctl.send(Control::Policy(ver, bytes)).is_err() {
-                                        return;
-                                    }
-                                }
-                                Err(e) => tracing::warn!("fetching version {}: {e}", v.version),
-                            }
-                        }
-                        tokio::time::sleep(Duration::from_millis(200)).await;
-                    }
-                });
+                tokio::spawn(tpsp_proto::client::follow_policies(client.clone(), version, move |ver, _, bytes| {
+                    let sent = ctl.send(Control::Policy(ver, bytes)).is_ok();
+                    async move { Ok(sent) }
+                }));
                 let mut rep_client = client.clone();
                 tokio::spawn(async move {
                     while let Some((episodes, env_steps)) = report_rx.recv().await {

@@ -70,7 +70,12 @@ fn real_perturbations_change_the_threat() {
     let z = |i: usize| {
         Perturbation::new(
             &[ObjectPerturbation { obj: 0, dv: 0.4, dt_s: 0.0 }, ObjectPerturbation { obj: 1, dv: -0.3, dt_s: 1.0 }],
-            EgoPerturbation { ds_m: 0.0, dd_m: if i.is_multiple_of(2) { 0.8 } else { -0.8 }, dpsi_rad: 0.1, dv_mps: 2.0 },
+            EgoPerturbation {
+                ds_m: 0.0,
+                dd_m: if i.is_multiple_of(2) { 0.8 } else { -0.8 },
+                dpsi_rad: 0.1,
+                dv_mps: 2.0,
+            },
         )
         .unwrap()
     };

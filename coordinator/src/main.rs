@@ -30,7 +30,7 @@ struct Cli {
 enum Cmd {
     /// Serve the coordinator and run the learner and actors as supervised child processes.
     Up {
-        /// A config file layered over the embedded default.
+        /// A run config (e.g. configs/vanilla_ppo.toml) over the built-in defaults of every option; without one the embedded configs/tpsp.toml runs.
         #[arg(long)]
         config: Option<PathBuf>,
         /// Override one key, e.g. --set learner.lr=1e-4 (repeatable).
@@ -372,8 +372,28 @@ async fn up(
         c.finish();
         c.stats()
     };
+    if sup.is_none() {
+        // --serve-only: the workers are someone else's processes; give them the same grace to
+        // see `stop` in their heartbeats, checkpoint and leave before the listener closes.
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while Instant::now() < deadline {
+            let left = {
+                let mut c = svc.core();
+                c.expire();
+                c.members.len()
+            };
+            if left == 0 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        }
+    }
     let _ = stop_tx.send(());
-    let _ = server.await;
+    // Open server streams (WatchPolicy, WatchStats) would hold a graceful shutdown forever.
+    let mut server = server;
+    if tokio::time::timeout(Duration::from_secs(5), &mut server).await.is_err() {
+        server.abort();
+    }
     eprintln!(
         "coordinator: {} after {:.0} s: {} versions, {} env steps ({:.0} steps/s overall), {} episodes, last version: return {:.3}, collision {:.1}%, off-road {:.1}%, goal {:.1}%; restarts {}",
         if interrupted {

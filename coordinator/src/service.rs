@@ -51,13 +51,7 @@ impl CoordinatorService {
     }
 
     fn authorize<T>(&self, req: &Request<T>) -> Result<(), Status> {
-        let Some(token) = &self.token else { return Ok(()) };
-        let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
-        match got.and_then(|v| v.strip_prefix("Bearer ")) {
-            Some(t) if t == token => Ok(()),
-            Some(_) => Err(Status::unauthenticated("authorization: wrong bearer token")),
-            None => Err(Status::unauthenticated("authorization: this call needs `Bearer <token>`")),
-        }
+        tpsp_proto::client::check_bearer(self.token.as_deref(), req)
     }
 }
 

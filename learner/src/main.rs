@@ -96,7 +96,8 @@ fn run(args: Args) -> Result<()> {
         None if !l.init_policy.is_empty() => {
             // A fresh run starting from another run's weights (e.g. a trained vanilla policy
             // under `learner.frozen` for the perturber's threat-finding check).
-            let bytes = std::fs::read(&l.init_policy).with_context(|| format!("learner.init_policy {}", l.init_policy))?;
+            let bytes =
+                std::fs::read(&l.init_policy).with_context(|| format!("learner.init_policy {}", l.init_policy))?;
             let (p, meta) = Policy::from_snapshot(&bytes, &layout, &device)
                 .with_context(|| format!("learner.init_policy {}", l.init_policy))?;
             tracing::info!(from = %l.init_policy, from_version = meta.policy_version, "initial weights loaded");

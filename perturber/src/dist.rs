@@ -124,6 +124,19 @@ pub fn entropy_tensor(log_std: &Tensor, mask: &Tensor) -> Result<Tensor> {
     Ok((log_std.affine(1.0, 0.5 + HALF_LN_TAU as f64)? * mask)?.sum(D::Minus1)?)
 }
 
+/// Differentiable single-sample estimate `[B]` of the entropy of the *squashed* z = λ·z_max ⊙
+/// tanh(z_raw) over the masked dimensions, up to the constant Σ log(λ·z_max): with
+/// z_raw = μ + σ·ε (reparameterised, `eps` `[B, Z_DIM]` of N(0, 1) draws),
+/// H(z) ≈ Σ_d [log σ_d + ½ε_d² + ½ln 2π + log(1 − tanh²(z_raw_d))].
+/// Unlike the Gaussian entropy of z_raw it does not grow without bound as σ does: once tanh
+/// saturates, a wider z_raw spreads z no further, and the Jacobian term pays for it.
+pub fn squashed_entropy_tensor(mu: &Tensor, log_std: &Tensor, eps: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let z_raw = (mu + (log_std.exp()? * eps)?)?;
+    let jac = z_raw.tanh()?.sqr()?.affine(-1.0, 1.0 + 1e-6)?.log()?;
+    let per_dim = ((log_std + (eps.sqr()? * 0.5)?)?.affine(1.0, HALF_LN_TAU as f64)? + jac)?;
+    Ok((per_dim * mask)?.sum(D::Minus1)?)
+}
+
 /// The [`Perturbation`] of one scene: position p of `selection` is slot `selection.slots()[p]`,
 /// whose scene object is `slot_obj[slot]`; (δv, δt) = z[2p], z[2p + 1]; the ego part is
 /// z[16..20].
@@ -248,5 +261,28 @@ mod tests {
         // A speed scale of −1 or below is refused, not applied.
         z[0] = -1.0;
         assert!(to_perturbation(&z, &Selection::new(&[4]).unwrap(), &slot_obj).is_err());
+    }
+
+    #[test]
+    fn squashed_entropy_estimate_peaks_at_moderate_spread() {
+        // H(tanh(x)), x ~ N(0, 1): h(N(0, 1)) + E[log(1 − tanh² x)] = 1.4189 − 0.7499 = 0.669
+        // (numerical integration); the estimate, averaged over many draws, matches it.
+        let n = 20_000;
+        let mut rng = Rng::new(5);
+        let est = |log_std: f32, rng: &mut Rng| -> f32 {
+            let mu = Tensor::zeros((n, Z_DIM), candle_core::DType::F32, &Device::Cpu).unwrap();
+            let ls = Tensor::full(log_std, (n, Z_DIM), &Device::Cpu).unwrap();
+            let eps: Vec<f32> = (0..n * Z_DIM).map(|_| rng.normal() as f32).collect();
+            let eps = Tensor::from_vec(eps, (n, Z_DIM), &Device::Cpu).unwrap();
+            let mut m = vec![0f32; Z_DIM];
+            m[0] = 1.0;
+            let mask = Tensor::from_vec(m, Z_DIM, &Device::Cpu).unwrap().broadcast_as((n, Z_DIM)).unwrap();
+            squashed_entropy_tensor(&mu, &ls, &eps, &mask).unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap()
+        };
+        let h1 = est(0.0, &mut rng);
+        assert!((h1 - 0.669).abs() < 0.02, "{h1}");
+        // Wider than tanh can use is *less* entropy in z, and so is narrower.
+        assert!(est(2.0, &mut rng) < h1 - 0.3);
+        assert!(est(-2.0, &mut rng) < h1 - 0.3);
     }
 }

@@ -14,7 +14,7 @@ use tokio::net::TcpListener;
 use tonic::transport::Server;
 use tonic::transport::server::TcpIncoming;
 use tpsp_perturber::service::{BatchRecord, PerturberCore, PerturberService, ReportOutcome};
-use tpsp_proto::client::{CoordinatorClient, connect, fetch_policy};
+use tpsp_proto::client::{CoordinatorClient, connect, follow_policies};
 use tpsp_proto::config::RunConfig;
 use tpsp_proto::v1;
 use tpsp_proto::v1::perturber_server::PerturberServer;
@@ -129,40 +129,17 @@ async fn run(args: Args) -> Result<()> {
     // π_θ̄: the latest version, then every new one.
     {
         let core = core.clone();
-        let mut c = client.clone();
-        tokio::spawn(async move {
-            let mut after = 0u64;
-            loop {
-                let stream = c.watch_policy(v1::WatchPolicyRequest { after_version: after }).await;
-                let Ok(stream) = stream else {
-                    tokio::time::sleep(Duration::from_secs(1)).await;
-                    continue;
-                };
-                let mut stream = stream.into_inner();
-                while let Ok(Some(v)) = stream.message().await {
-                    if v.version <= after {
-                        continue;
-                    }
-                    match fetch_policy(&mut c, v.version).await {
-                        Ok((ver, bytes)) => {
-                            let core = core.clone();
-                            let env_steps = v.env_steps;
-                            let r = tokio::task::spawn_blocking(move || {
-                                core.lock().unwrap_or_else(|p| p.into_inner()).set_policy(ver, env_steps, &bytes)
-                            })
-                            .await;
-                            match r {
-                                Ok(Ok(())) => after = ver,
-                                Ok(Err(e)) => tracing::error!("policy version {ver} refused: {e}"),
-                                Err(e) => tracing::error!("policy task: {e}"),
-                            }
-                        }
-                        Err(e) => tracing::warn!("fetching version {}: {e}", v.version),
-                    }
-                }
-                tokio::time::sleep(Duration::from_millis(200)).await;
+        tokio::spawn(follow_policies(client.clone(), 0, move |ver, env_steps, bytes| {
+            let core = core.clone();
+            async move {
+                tokio::task::spawn_blocking(move || {
+                    core.lock().unwrap_or_else(|p| p.into_inner()).set_policy(ver, env_steps, &bytes)
+                })
+                .await
+                .map_err(|e| format!("policy task: {e}"))??;
+                Ok(true)
             }
-        });
+        }));
     }
     // Outcomes: perturber.csv rows, buffer candidates and stats to the coordinator, checkpoints.
     let (out_tx, mut out_rx) = tokio::sync::mpsc::unbounded_channel::<ReportOutcome>();

@@ -529,13 +529,7 @@ impl PerturberService {
     }
 
     fn authorize<T>(&self, req: &Request<T>) -> Result<(), Status> {
-        let Some(token) = &self.token else { return Ok(()) };
-        let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
-        match got.and_then(|v| v.strip_prefix("Bearer ")) {
-            Some(t) if t == token => Ok(()),
-            Some(_) => Err(Status::unauthenticated("authorization: wrong bearer token")),
-            None => Err(Status::unauthenticated("authorization: this call needs `Bearer <token>`")),
-        }
+        tpsp_proto::client::check_bearer(self.token.as_deref(), req)
     }
 }
 
@@ -637,8 +631,10 @@ mod tests {
             ego: None,
         });
         assert!(message(c.perturb(&req(nan_base))).starts_with("scenes[0].base.objects[0].dv"));
-        assert!(message(c.perturb(&v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: vec![] }))
-            .starts_with("scenes"));
+        assert!(
+            message(c.perturb(&v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: vec![] }))
+                .starts_with("scenes")
+        );
         // Still serving; an update iteration (version 1) pairs every item, version 2 none.
         let r = perturb(&mut c, 1, 5).unwrap();
         assert_eq!(r.items.len(), 5);

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use tpsp_policy::optim::{AdamW, AdamWConfig, grad_norm};
 
 use crate::batch::FeatureBatch;
-use crate::dist::{Sample, Z_DIM, entropy_tensor, log_prob_tensor};
+use crate::dist::{Sample, Z_DIM, log_prob_tensor, squashed_entropy_tensor};
 use crate::features::SceneFeatures;
 use crate::net::{GNet, GNetConfig};
 use crate::select::Selection;
@@ -194,7 +194,14 @@ impl Reinforce {
         let z_raw: Vec<f32> = samples.iter().flat_map(|x| x.z_raw).collect();
         let z_raw = Tensor::from_vec(z_raw, (s, Z_DIM), &dev)?;
         let logp = log_prob_tensor(&z_raw, &out.mu, &out.log_std, &out.mask)?;
-        let entropy = entropy_tensor(&out.log_std, &out.mask)?.mean_all()?;
+        // The entropy bonus is on the perturbation z itself (ARCHITECTURE §7 "H_z"), estimated by
+        // reparameterised draws: the Gaussian entropy of z_raw would reward σ growing without
+        // bound (Adam turns its small constant gradient into full-size steps), saturating tanh.
+        // Drawn from a stream keyed by the update count, so a resumed checkpoint draws the same.
+        let mut rng = tpsp_sim::rng::Rng::stream(0x5EED_0E27, self.num_updates);
+        let eps: Vec<f32> = (0..s * Z_DIM).map(|_| rng.normal() as f32).collect();
+        let eps = Tensor::from_vec(eps, (s, Z_DIM), &dev)?;
+        let entropy = squashed_entropy_tensor(&out.mu, &out.log_std, &eps, &out.mask)?.mean_all()?;
         let adv = Tensor::from_vec(normalized_advantages(dxi, self.cfg.adv_eps), s, &dev)?;
         let pg_loss = (adv * logp)?.mean_all()?.neg()?;
         let loss = (&pg_loss - (&entropy * self.cfg.entropy_coef as f64)?)?;

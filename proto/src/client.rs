@@ -127,3 +127,48 @@ pub async fn fetch_policy(client: &mut CoordinatorClient, version: u64) -> Resul
     }
     Ok((got_version, bytes))
 }
+
+/// Follow policy versions newer than `after`: every new version is fetched and handed to
+/// `on_version(version, env_steps, bytes)`, which returns `false` to stop. Reconnects after a
+/// lost stream; a version that cannot be fetched is logged and skipped, and one the callback
+/// refuses (`Err`) is logged and fetched again with the next announcement.
+pub async fn follow_policies<F, Fut>(mut client: CoordinatorClient, mut after: u64, mut on_version: F)
+where
+    F: FnMut(u64, u64, Vec<u8>) -> Fut,
+    Fut: std::future::Future<Output = Result<bool, String>>,
+{
+    loop {
+        let stream = client.watch_policy(v1::WatchPolicyRequest { after_version: after }).await;
+        let Ok(stream) = stream else {
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            continue;
+        };
+        let mut stream = stream.into_inner();
+        while let Ok(Some(v)) = stream.message().await {
+            if v.version <= after {
+                continue;
+            }
+            match fetch_policy(&mut client, v.version).await {
+                Ok((ver, bytes)) => match on_version(ver, v.env_steps, bytes).await {
+                    Ok(true) => after = ver,
+                    Ok(false) => return,
+                    Err(e) => tracing::error!("policy version {ver} refused: {e}"),
+                },
+                Err(e) => tracing::warn!("fetching version {}: {e}", v.version),
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// The server side of the bearer token: `Ok` when no token is configured or the request carries
+/// `authorization: Bearer <token>`, `UNAUTHENTICATED` otherwise.
+pub fn check_bearer<T>(token: Option<&str>, req: &Request<T>) -> Result<(), Status> {
+    let Some(token) = token else { return Ok(()) };
+    let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+    match got.and_then(|v| v.strip_prefix("Bearer ")) {
+        Some(t) if t == token => Ok(()),
+        Some(_) => Err(Status::unauthenticated("authorization: wrong bearer token")),
+        None => Err(Status::unauthenticated("authorization: this call needs `Bearer <token>`")),
+    }
+}

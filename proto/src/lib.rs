@@ -39,8 +39,12 @@ mod tests {
 
     #[test]
     fn generated_types_exist() {
-        let req =
-            super::v1::JoinRequest { role: super::v1::Role::Actor as i32, name: "actor-0".into(), obs_layout_hash: 1, ..Default::default() };
+        let req = super::v1::JoinRequest {
+            role: super::v1::Role::Actor as i32,
+            name: "actor-0".into(),
+            obs_layout_hash: 1,
+            ..Default::default()
+        };
         let bytes = req.encode_to_vec();
         assert_eq!(super::v1::JoinRequest::decode(bytes.as_slice()).unwrap(), req);
         // Client and server modules are generated.

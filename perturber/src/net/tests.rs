@@ -139,7 +139,7 @@ fn the_scorer_gets_gradient_through_mu() {
         assert!(g("policy.0.weight").is_some_and(|v| v > 0.0));
     }
     // Straight-through keeps the row's value: μ differs from the weight-scaled network's.
-    let a = GNet::new(tiny_cfg(), 2, &Device::Cpu).unwrap();
+    let a = GNet::new(GNetConfig { row_scale: RowScale::Weight, ..tiny_cfg() }, 2, &Device::Cpu).unwrap();
     let b = GNet::new(GNetConfig { row_scale: RowScale::StraightThrough, ..tiny_cfg() }, 2, &Device::Cpu).unwrap();
     let batch = FeatureBatch::from_features(&[random_features(5, 3, 1)]).unwrap();
     let z = random_z_pi(1, 6, 3);

@@ -92,7 +92,12 @@ fn sample_request_count_bounds() {
 
 #[test]
 fn join_checks_role_name_and_hash() {
-    let req = |role: i32, name: &str| v1::JoinRequest { role, name: name.into(), obs_layout_hash: 0xabc, ..Default::default() };
+    let req = |role: i32, name: &str| v1::JoinRequest {
+        role,
+        name: name.into(),
+        obs_layout_hash: 0xabc,
+        ..Default::default()
+    };
     let info = JoinInfo::try_from(req(v1::Role::Actor as i32, "actor-0")).unwrap();
     assert_eq!((info.role, info.name.as_str()), (WorkerRole::Actor, "actor-0"));
     assert_eq!(v1::Role::from(info.role), v1::Role::Actor);
@@ -107,7 +112,12 @@ fn join_checks_role_name_and_hash() {
     assert!(JoinInfo::try_from(req(v1::Role::Learner as i32, &"é".repeat(128))).is_ok(), "128 chars, 256 bytes");
     assert_eq!(field_of(JoinInfo::try_from(req(v1::Role::Learner as i32, " learner"))), "name");
     assert_eq!(field_of(JoinInfo::try_from(req(v1::Role::Learner as i32, "lea\0rner"))), "name");
-    let no_hash = v1::JoinRequest { role: v1::Role::Learner as i32, name: "learner".into(), obs_layout_hash: 0, ..Default::default() };
+    let no_hash = v1::JoinRequest {
+        role: v1::Role::Learner as i32,
+        name: "learner".into(),
+        obs_layout_hash: 0,
+        ..Default::default()
+    };
     assert!(JoinInfo::try_from(no_hash).is_ok(), "0 means: adopt the run's layout");
 }
 

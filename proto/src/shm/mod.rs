@@ -73,7 +73,10 @@ pub struct ShmConfig {
     /// memory. Default 1.
     pub max_subscribers: usize,
     /// Longest a publish blocks on a full subscriber buffer before it fails with [`ShmError::NotDelivered`].
-    /// Default 30 s.
+    /// Default 300 s. A learner that is slower than its actors drains one publisher's queue before the
+    /// next (iceoryx2 0.10's subscriber scans its connections from the first each time), so a slow
+    /// learner can leave an actor blocked for many update cycles; only a learner that stopped
+    /// draining altogether should fail the send.
     pub send_timeout: Duration,
     /// Longest the first publish (or one after a failed delivery) waits for the handshake before it fails with
     /// [`ShmError::NotReady`]. Default 30 s.
@@ -86,7 +89,7 @@ impl Default for ShmConfig {
             buffer_chunks: 3,
             max_publishers: 16,
             max_subscribers: 1,
-            send_timeout: Duration::from_secs(30),
+            send_timeout: Duration::from_secs(300),
             ready_timeout: Duration::from_secs(30),
         }
     }

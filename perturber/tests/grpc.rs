@@ -1,0 +1,68 @@
+//! The Perturber service over real gRPC: bad input gets INVALID_ARGUMENT naming the field, and
+//! the service keeps serving.
+
+use std::sync::{Arc, Mutex};
+use tonic::Code;
+use tpsp_perturber::service::{PerturberCore, PerturberService};
+use tpsp_proto::config::RunConfig;
+use tpsp_proto::v1;
+use tpsp_proto::v1::perturber_client::PerturberClient;
+use tpsp_proto::v1::perturber_server::PerturberServer;
+use tpsp_sim::source::SceneSource;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
+    let mut cfg = RunConfig::default();
+    cfg.perturber.enabled = true;
+    cfg.perturber.mode = "tpsp_no_pa".into();
+    cfg.run.scenes = "gen:*@0..10".into();
+    let source = Arc::new(SceneSource::parse(&cfg.run.scenes).unwrap());
+    let core = Arc::new(Mutex::new(PerturberCore::new(cfg, source.clone()).unwrap()));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let svc = PerturberService::new(core, None, None);
+    tokio::spawn(async move {
+        tonic::transport::Server::builder()
+            .add_service(PerturberServer::new(svc))
+            .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener))
+            .await
+    });
+    let mut client = loop {
+        match PerturberClient::connect(format!("http://{addr}")).await {
+            Ok(c) => break c,
+            Err(_) => tokio::time::sleep(std::time::Duration::from_millis(50)).await,
+        }
+    };
+    let scene =
+        |i: u64| v1::SceneAssignment { scene_id: source.id(i as usize).unwrap(), seed: i, scene_index: i, base: None };
+    let reply = client
+        .perturb(v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: (0..4).map(scene).collect() })
+        .await
+        .unwrap()
+        .into_inner();
+    let id = reply.items[0].perturbation_id;
+    assert!(reply.items.iter().all(|i| i.paired && i.z.is_some()));
+    let report = |id: u64, c_per: Vec<f32>| v1::ReportThreatRequest {
+        worker_id: 1,
+        reports: vec![v1::ThreatReport { perturbation_id: id, c_per, c_org: vec![0.1, 0.2], infeasible: false }],
+    };
+    for (req, field) in [
+        (report(424_242, vec![0.3]), "reports[0].perturbation_id"),
+        (report(id, vec![0.3, f32::NAN]), "reports[0].c_per[1]"),
+        (report(id, vec![]), "reports[0].c_per"),
+    ] {
+        let e = client.report_threat(req).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        assert!(e.message().starts_with(field), "{}", e.message());
+    }
+    let mut bad = scene(2);
+    bad.scene_index = 1_000;
+    let e =
+        client.perturb(v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: vec![bad] }).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    // Still serving, and nothing was consumed by the refused calls.
+    let ok = client.report_threat(report(id, vec![0.3, 0.4])).await.unwrap().into_inner();
+    assert_eq!(ok.accepted, 1);
+    let stats = client.get_perturber_stats(v1::GetPerturberStatsRequest {}).await.unwrap().into_inner();
+    assert_eq!((stats.mode.as_str(), stats.reports, stats.perturbations), ("tpsp_no_pa", 1, 4));
+}
