@@ -29,10 +29,14 @@ pub const METRICS_COLUMNS: &[&str] = &[
     "p_buffer",
     "perturber_updates",
     "infeasible_fraction",
+    "selected_vehicle",
+    "selected_pedestrian",
+    "selected_cyclist",
+    "delta_xi_hist",
 ];
 
 /// One `metrics.csv` row.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct MetricsRow {
     pub version: u64,
     pub env_steps: u64,
@@ -57,8 +61,10 @@ pub struct MetricsRow {
 }
 
 /// The perturber's part of a `metrics.csv` row.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct PerturberRow {
+    /// Paired reports behind the means; 0 leaves the ξ / Δξ / infeasible columns empty.
+    pub reports: u64,
     pub xi_per: f64,
     pub xi_org: f64,
     pub delta_xi: f64,
@@ -66,6 +72,10 @@ pub struct PerturberRow {
     pub lambda: f64,
     pub updates: u64,
     pub infeasible_fraction: f64,
+    /// Objects selected so far, by type: vehicle, pedestrian, cyclist.
+    pub selected_types: [u64; 3],
+    /// Δξ histogram over [-1, 1] of the reports since the previous row (written `a;b;…`).
+    pub delta_xi_hist: Vec<u64>,
 }
 
 impl MetricsRow {
@@ -93,19 +103,25 @@ impl MetricsRow {
     }
 
     fn perturber_csv(&self) -> String {
+        // Means over zero reports are unknown, not zero.
+        let mean = |p: &PerturberRow, v: f64| if p.reports == 0 { String::new() } else { format!("{v:.6}") };
         match &self.perturber {
-            None => format!(",,,,,{},{:.4},,", self.buffer_size, self.p_buffer),
+            None => format!(",,,,,{},{:.4},,,,,,", self.buffer_size, self.p_buffer),
             Some(p) => format!(
-                "{:.6},{:.6},{:.6},{:.6},{:.4},{},{:.4},{},{:.4}",
-                p.xi_per,
-                p.xi_org,
-                p.delta_xi,
-                p.delta_xi_std,
+                "{},{},{},{},{:.4},{},{:.4},{},{},{},{},{},{}",
+                mean(p, p.xi_per),
+                mean(p, p.xi_org),
+                mean(p, p.delta_xi),
+                mean(p, p.delta_xi_std),
                 p.lambda,
                 self.buffer_size,
                 self.p_buffer,
                 p.updates,
-                p.infeasible_fraction
+                mean(p, p.infeasible_fraction),
+                p.selected_types[0],
+                p.selected_types[1],
+                p.selected_types[2],
+                p.delta_xi_hist.iter().map(|c| c.to_string()).collect::<Vec<_>>().join(";")
             ),
         }
     }

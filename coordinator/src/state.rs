@@ -67,6 +67,7 @@ impl EpisodeAgg {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct PerturberAgg {
     pub reports: u64,
+    pub hist: [u64; 20],
     pub xi_per: f64,
     pub xi_org: f64,
     pub dxi: f64,
@@ -83,6 +84,11 @@ impl PerturberAgg {
         self.dxi += s.delta_xi_mean * n;
         self.dxi_sq += (s.delta_xi_std * s.delta_xi_std + s.delta_xi_mean * s.delta_xi_mean) * n;
         self.infeasible += s.infeasible_fraction * n;
+        if new_reports > 0 {
+            for (h, c) in self.hist.iter_mut().zip(&s.delta_xi_hist) {
+                *h += c;
+            }
+        }
     }
 }
 
@@ -286,12 +292,15 @@ impl Core {
     fn perturber_row(&self) -> Option<PerturberRow> {
         let s = self.perturber_stats.as_ref()?;
         let g = &self.pagg;
+        let t = |i: usize| s.selected_types.get(i).copied().unwrap_or(0);
+        let selected_types = [t(0), t(1), t(2)];
         if g.reports == 0 {
-            return Some(PerturberRow { lambda: s.lambda, updates: s.updates, ..Default::default() });
+            return Some(PerturberRow { lambda: s.lambda, updates: s.updates, selected_types, ..Default::default() });
         }
         let n = g.reports as f64;
         let mean = g.dxi / n;
         Some(PerturberRow {
+            reports: g.reports,
             xi_per: g.xi_per / n,
             xi_org: g.xi_org / n,
             delta_xi: mean,
@@ -299,6 +308,8 @@ impl Core {
             lambda: s.lambda,
             updates: s.updates,
             infeasible_fraction: g.infeasible / n,
+            selected_types,
+            delta_xi_hist: g.hist.to_vec(),
         })
     }
 
