@@ -72,6 +72,7 @@ fn spawn(spec: &ChildSpec) -> Result<Child, SuperviseError> {
     let log2 = log.try_clone().map_err(err)?;
     Command::new(&spec.program)
         .args(&spec.args)
+        .envs(spec.env.iter().map(|(k, v)| (k.as_str(), v.as_str())))
         .stdin(Stdio::null())
         .stdout(Stdio::from(log))
         .stderr(Stdio::from(log2))
@@ -250,6 +251,25 @@ mod tests {
         assert!(msg.contains("test-0 crashed 3 times") && msg.contains("exit status: 3"), "{msg}");
         s.shutdown(Duration::from_secs(2));
         assert!(s.pids().is_empty());
+        let _ = std::fs::remove_file(&log);
+    }
+
+    #[test]
+    fn children_get_their_environment() {
+        let log = std::env::temp_dir().join(format!("tpsp-sup-env-{}.log", std::process::id()));
+        let _ = std::fs::remove_file(&log);
+        let mut sp = spec(0, "echo \"value=$TPSP_SUPERVISOR_TEST\"", &log);
+        sp.env = vec![("TPSP_SUPERVISOR_TEST".into(), "set-by-spec".into())];
+        let policy = RestartPolicy {
+            max_restarts: 0,
+            window: Duration::from_secs(60),
+            base_backoff: Duration::from_millis(10),
+            max_backoff: Duration::from_millis(10),
+        };
+        let mut s = Supervisor::start(vec![sp], policy).unwrap();
+        assert!(s.wait_all(Duration::from_secs(5)), "the child exits");
+        let text = std::fs::read_to_string(&log).unwrap();
+        assert!(text.contains("value=set-by-spec"), "{text:?}");
         let _ = std::fs::remove_file(&log);
     }
 }
