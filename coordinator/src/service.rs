@@ -237,7 +237,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         let mut c = self.core();
         let accepted = c.push_buffer(entries, r.stats);
         let buffer_size = c.buffer.as_ref().map_or(0, |b| b.len() as u64);
-        Ok(Response::new(v1::PushBufferReply { accepted, buffer_size }))
+        Ok(Response::new(v1::PushBufferReply { accepted, buffer_size, env_steps: c.env_steps }))
     }
 
     async fn get_stats(&self, _req: Request<v1::GetStatsRequest>) -> Result<Response<v1::Stats>, Status> {

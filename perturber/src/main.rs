@@ -174,8 +174,9 @@ async fn run(args: Args) -> Result<()> {
                 }
                 let stats = core.lock().unwrap_or_else(|p| p.into_inner()).take_stats();
                 let req = v1::PushBufferRequest { worker_id, candidates, stats: Some(stats) };
-                if let Err(e) = c.push_buffer(req).await {
-                    tracing::warn!("push_buffer: {e}");
+                match c.push_buffer(req).await {
+                    Ok(r) => core.lock().unwrap_or_else(|p| p.into_inner()).set_run_env_steps(r.get_ref().env_steps),
+                    Err(e) => tracing::warn!("push_buffer: {e}"),
                 }
             }
         })

@@ -145,6 +145,8 @@ pub struct PerturberCore {
     policy: Option<Policy>,
     policy_version: u64,
     policy_env_steps: u64,
+    /// The run's env steps as the coordinator counts them (it answers every push).
+    run_env_steps: u64,
     rng: Rng,
     next_id: u64,
     pending: HashMap<u64, Pending>,
@@ -203,6 +205,7 @@ impl PerturberCore {
             policy: None,
             policy_version: 0,
             policy_env_steps: 0,
+            run_env_steps: 0,
             next_id: 1,
             pending: HashMap::new(),
             order: VecDeque::new(),
@@ -245,9 +248,15 @@ impl PerturberCore {
         self.policy_version
     }
 
-    /// λ now (it follows the env steps of the latest policy version).
+    /// The run's env steps, from the coordinator (the λ clock, like p_B's).
+    pub fn set_run_env_steps(&mut self, env_steps: u64) {
+        self.run_env_steps = self.run_env_steps.max(env_steps);
+    }
+
+    /// λ now: it follows the run's env steps as the coordinator counts them (the same clock as
+    /// p_B), or the latest policy's, whichever is further.
     pub fn lambda(&self) -> f32 {
-        self.cfg.lambda(self.policy_env_steps)
+        self.cfg.lambda(self.run_env_steps.max(self.policy_env_steps))
     }
 
     /// `Perturb`: one item per scene, in order.
@@ -453,7 +462,7 @@ impl PerturberCore {
         let rec = BatchRecord {
             batch: self.batches,
             policy_version: self.policy_version,
-            env_steps: self.policy_env_steps,
+            env_steps: self.run_env_steps.max(self.policy_env_steps),
             lambda: self.lambda(),
             size: batch.len(),
             dxi_mean: mean as f32,
