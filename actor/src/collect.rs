@@ -141,6 +141,8 @@ impl Collector {
             for j in 0..venv.num_envs() {
                 s.park(j);
             }
+            // Both series of a pair are scored with the same weights.
+            s.set_threat_config(venv.threat_config());
             s
         });
         if shadow.is_active(e) || self.pending[e].is_some() {

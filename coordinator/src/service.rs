@@ -222,13 +222,18 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         if r.worker_id == 0 {
             return Err(Status::invalid_argument("worker_id: must be set (the id Join returned)"));
         }
-        let num_scenes = self.core().source_len() as u64;
+        let (num_scenes, zmax) = {
+            let c = self.core();
+            (c.source_len() as u64, c.cfg.perturber.z_max)
+        };
+        let id_of = |idx: u64| self.core().scene_id(idx as usize);
         let entries = r
             .candidates
             .iter()
             .enumerate()
             .map(|(i, c)| {
-                buffer_entry(c, num_scenes).map_err(|e| Status::invalid_argument(format!("candidates[{i}].{e}")))
+                buffer_entry(c, num_scenes, &zmax, &id_of)
+                    .map_err(|e| Status::invalid_argument(format!("candidates[{i}].{e}")))
             })
             .collect::<Result<Vec<_>, _>>()?;
         if let Some(s) = &r.stats {
@@ -258,15 +263,26 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
 }
 
 /// A checked buffer candidate.
-fn buffer_entry(c: &v1::BufferCandidate, num_scenes: u64) -> Result<crate::buffer::BufferEntry, String> {
+fn buffer_entry(
+    c: &v1::BufferCandidate,
+    num_scenes: u64,
+    zmax: &tpsp_sim::ZMax,
+    id_of: &dyn Fn(u64) -> Option<String>,
+) -> Result<crate::buffer::BufferEntry, String> {
     if c.scene_id.is_empty() || c.scene_id.len() > tpsp_proto::convert::MAX_SCENE_ID_BYTES {
         return Err(format!("scene_id: must hold 1..={} bytes", tpsp_proto::convert::MAX_SCENE_ID_BYTES));
     }
     if c.scene_index >= num_scenes {
         return Err(format!("scene_index: {} is out of range (D holds {num_scenes} scenes)", c.scene_index));
     }
+    if id_of(c.scene_index).as_deref() != Some(c.scene_id.as_str()) {
+        return Err(format!("scene_id: {:?} is not scene {} of D", c.scene_id, c.scene_index));
+    }
     let z = c.z.as_ref().ok_or("z: must be set")?;
     let z = tpsp_proto::convert::perturbation_from_proto(z).map_err(|e| format!("z.{e}"))?;
+    if !z.within(zmax) {
+        return Err("z: exceeds z_max".into());
+    }
     if !(0.0..=1.0).contains(&c.xi_per) {
         return Err(format!("xi_per: must be in [0, 1], got {}", c.xi_per));
     }

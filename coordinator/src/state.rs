@@ -342,6 +342,11 @@ impl Core {
         Ok(out)
     }
 
+    /// The id of scene `idx` of D.
+    pub fn scene_id(&self, idx: usize) -> Option<String> {
+        self.source.id(idx).ok()
+    }
+
     /// Number of scenes in the run's source D.
     pub fn source_len(&self) -> usize {
         self.source.len()

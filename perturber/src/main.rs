@@ -162,8 +162,10 @@ async fn run(args: Args) -> Result<()> {
                                     let _ = f.write_all(b.csv().as_bytes());
                                     let _ = f.flush();
                                 }
-                                if b.update.is_some() && b.batch % ckpt_every == 0 {
-                                    checkpoint(&core, run_dir.as_ref(), b.batch);
+                                if let Some(u) = &b.update
+                                    && u.num_updates % ckpt_every == 0
+                                {
+                                    checkpoint(&core, run_dir.as_ref(), u.num_updates);
                                 }
                             }
                             candidates = o.candidates;

@@ -206,7 +206,13 @@ impl PerturberCore {
             policy_version: 0,
             policy_env_steps: 0,
             run_env_steps: 0,
-            next_id: 1,
+            // Ids of a restarted perturber must not collide with the ones actors still hold:
+            // each start takes its own range (start time in seconds, in the high 32 bits).
+            next_id: (std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs() & 0xFFFF_FFFF)
+                << 32)
+                | 1,
             pending: HashMap::new(),
             order: VecDeque::new(),
             batch: Vec::new(),
@@ -360,9 +366,13 @@ impl PerturberCore {
                     },
                 );
                 self.order.push_back(id);
-                while self.order.len() > MAX_PENDING {
-                    if let Some(old) = self.order.pop_front() {
-                        self.pending.remove(&old);
+                // `order` may still hold reported ids; the cap is on what is really pending.
+                while self.pending.len() > MAX_PENDING {
+                    match self.order.pop_front() {
+                        Some(old) => {
+                            self.pending.remove(&old);
+                        }
+                        None => break,
                     }
                 }
             }
@@ -410,9 +420,15 @@ impl PerturberCore {
                 out.stale += 1;
             }
             if self.batch.len() >= self.cfg.perturber.update_batch as usize {
-                let (rec, cands) = self.finish_batch()?;
-                out.batches.push(rec);
-                out.candidates.extend(cands);
+                // The reports are used either way: a failed update is logged and its batch
+                // dropped, and the caller still gets its count.
+                match self.finish_batch() {
+                    Ok((rec, cands)) => {
+                        out.batches.push(rec);
+                        out.candidates.extend(cands);
+                    }
+                    Err(e) => tracing::error!("G_φ batch dropped: {}", e.message()),
+                }
             }
         }
         // Forget the order entries of reported ids lazily.

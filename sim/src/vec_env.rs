@@ -330,7 +330,16 @@ impl VecEnv {
     pub fn set_threat_config(&mut self, cfg: ThreatConfig) {
         for s in &mut self.slots {
             s.threat_cfg = cfg;
+            // An episode that has not stepped yet gets its c_0 under the new weights.
+            if s.tracking_threat && s.threat.len() == 1 {
+                s.threat[0] = step_threat(&s.world, &cfg).c_t;
+            }
         }
+    }
+
+    /// The threat weights of tracked episodes.
+    pub fn threat_config(&self) -> ThreatConfig {
+        self.slots.first().map_or_else(ThreatConfig::default, |s| s.threat_cfg)
     }
 
     /// Is env `e` running an episode (not parked)?
