@@ -88,6 +88,8 @@ async fn run(args: Args) -> Result<()> {
         .context("joining the coordinator")?
         .into_inner();
     let worker_id = join.worker_id;
+    // The id can change: a perturber whose lease lapsed joins again (below).
+    let current_id = Arc::new(std::sync::atomic::AtomicU64::new(worker_id));
     let source = Arc::new(SceneSource::parse(&cfg.run.scenes).context("run.scenes")?);
     let mut core = PerturberCore::new(cfg.clone(), source).map_err(anyhow::Error::msg)?;
     let ckpt_dir = args.run_dir.as_ref().map(|d| d.join("checkpoints"));
@@ -112,15 +114,33 @@ async fn run(args: Args) -> Result<()> {
     {
         let mut hb = client.clone();
         let lease = join.lease_ms;
+        let rejoin = v1::JoinRequest {
+            role: v1::Role::Perturber as i32,
+            name: args.name.clone(),
+            advertise_addr: advertise.clone(),
+            ..Default::default()
+        };
+        let current_id = current_id.clone();
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
+                let worker_id = current_id.load(std::sync::atomic::Ordering::SeqCst);
                 match hb.heartbeat(v1::HeartbeatRequest { worker_id }).await {
                     Ok(r) if r.get_ref().stop => {
                         let _ = stop_tx.send(true);
                         return;
                     }
                     Ok(_) => {}
+                    // The lease lapsed (the coordinator then forgot this perturber's address and
+                    // actors stopped asking it): join again under the same name and address.
+                    Err(e) if e.code() == tonic::Code::NotFound => match hb.join(rejoin.clone()).await {
+                        Ok(j) => {
+                            let id = j.into_inner().worker_id;
+                            current_id.store(id, std::sync::atomic::Ordering::SeqCst);
+                            tracing::warn!(worker_id = id, "lease lapsed; joined again");
+                        }
+                        Err(e) => tracing::warn!("joining again: {e}"),
+                    },
                     Err(e) => tracing::warn!("heartbeat: {e}"),
                 }
             }
@@ -147,6 +167,7 @@ async fn run(args: Args) -> Result<()> {
         let core = core.clone();
         let mut c = client.clone();
         let run_dir = args.run_dir.clone();
+        let current_id = current_id.clone();
         let ckpt_every = cfg.perturber.checkpoint_every.max(1);
         tokio::spawn(async move {
             let mut csv = run_dir.as_ref().and_then(|d| open_csv(&d.join("perturber.csv")));
@@ -175,6 +196,7 @@ async fn run(args: Args) -> Result<()> {
                     _ = tick.tick() => {}
                 }
                 let stats = core.lock().unwrap_or_else(|p| p.into_inner()).take_stats();
+                let worker_id = current_id.load(std::sync::atomic::Ordering::SeqCst);
                 let req = v1::PushBufferRequest { worker_id, candidates, stats: Some(stats) };
                 match c.push_buffer(req).await {
                     Ok(r) => core.lock().unwrap_or_else(|p| p.into_inner()).set_run_env_steps(r.get_ref().env_steps),
