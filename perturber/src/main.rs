@@ -63,7 +63,8 @@ const LATEST: &str = "perturber-latest.safetensors";
 
 async fn run(args: Args) -> Result<()> {
     let mut client: CoordinatorClient = connect(&args.coordinator, Duration::from_secs(60)).await?;
-    // The config first (a throw-away join would add a member), so join after binding.
+    // A first join fetches the run config (the listen address is in it); the join after binding
+    // advertises the real address and, under the same name, replaces this member.
     let probe = client
         .join(v1::JoinRequest { role: v1::Role::Perturber as i32, name: args.name.clone(), ..Default::default() })
         .await
@@ -177,6 +178,9 @@ async fn run(args: Args) -> Result<()> {
                 tokio::select! {
                     o = out_rx.recv() => match o {
                         Some(o) => {
+                            if o.stale > 0 {
+                                tracing::info!(stale = o.stale, "reports of a G_φ too many updates old: scored, not trained on");
+                            }
                             for b in &o.batches {
                                 log_batch(b);
                                 if let Some(f) = csv.as_mut() {

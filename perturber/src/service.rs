@@ -582,7 +582,7 @@ impl v1::perturber_server::Perturber for PerturberService {
             .map_err(|e| Status::internal(format!("report task: {e}")))??;
         let accepted = out.accepted;
         if let Some(tx) = &self.outcomes
-            && (!out.batches.is_empty() || !out.candidates.is_empty())
+            && (!out.batches.is_empty() || !out.candidates.is_empty() || out.stale > 0)
         {
             let _ = tx.send(out);
         }
