@@ -82,7 +82,8 @@ impl Default for ObsLayout {
     }
 }
 
-/// Reward weights (paper Appendix A): r = −3.5·d_col − 0.75·d_off + 0.5·d_goal.
+/// Reward weights (paper Appendix A): r = −3.5·d_col − 0.75·d_off + 0.5·d_goal, plus an
+/// optional potential-based goal-progress term (off by default).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RewardConfig {
@@ -92,11 +93,17 @@ pub struct RewardConfig {
     pub off_road: f32,
     /// Paid once, when the goal is reached (default 0.5).
     pub goal: f32,
+    /// Goal-progress shaping weight w (default 0, off): each step pays
+    /// w · (d_{t−1} − d_t) / max(d_0, 10 m), with d the distance to the goal. It is the
+    /// difference of the potential −w·d/d_0 (Ng et al. 1999), so it sums to w · (d_0 − d_T)/d_0
+    /// over an episode whatever the path, and does not change which policies are optimal
+    /// (up to discounting).
+    pub goal_progress: f32,
 }
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        RewardConfig { collision: -3.5, off_road: -0.75, goal: 0.5 }
+        RewardConfig { collision: -3.5, off_road: -0.75, goal: 0.5, goal_progress: 0.0 }
     }
 }
 
@@ -153,6 +160,7 @@ impl SimConfig {
             ("reward.collision", self.reward.collision),
             ("reward.off_road", self.reward.off_road),
             ("reward.goal", self.reward.goal),
+            ("reward.goal_progress", self.reward.goal_progress),
         ] {
             if !v.is_finite() {
                 errs.push(format!("{k} must be finite, got {v}"));

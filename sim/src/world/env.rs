@@ -16,6 +16,9 @@ use std::sync::Arc;
 
 /// Controlled steps in an episode (log steps 10 → 90).
 pub const EPISODE_STEPS: usize = EPISODE_END_STEP - EPISODE_START_STEP;
+/// Smallest distance scale of the goal-progress shaping, so an agent whose goal is (almost)
+/// where it starts is not paid for centimetres.
+pub const GOAL_PROGRESS_MIN_SCALE_M: f32 = 10.0;
 /// Objects every world reserves room for at construction.
 pub const MIN_CAPACITY: usize = 128;
 /// Up to this many objects, collision uses a brute-force bounding-circle broadphase (faster
@@ -78,6 +81,9 @@ pub struct World {
     /// Per agent: off-road at the last step (only such an agent can be beyond a road edge
     /// without touching one, so only it needs the drivable-area test).
     was_off_road: Vec<bool>,
+    /// Per agent: distance to the goal at the last step, and at t₀ (goal-progress shaping).
+    goal_dist: Vec<f32>,
+    goal_dist0: Vec<f32>,
     grid: DynamicGrid,
     max_radius: f32,
 }
@@ -107,6 +113,8 @@ impl World {
             reward: Vec::new(),
             episode_return: Vec::new(),
             was_off_road: Vec::new(),
+            goal_dist: Vec::new(),
+            goal_dist0: Vec::new(),
             grid: DynamicGrid::default(),
             max_radius: 0.0,
         };
@@ -159,6 +167,8 @@ impl World {
         self.events.reserve(num_objects.saturating_sub(self.events.len()));
         self.reward.reserve(num_objects.saturating_sub(self.reward.len()));
         self.episode_return.reserve(num_objects.saturating_sub(self.episode_return.len()));
+        self.goal_dist.reserve(num_objects.saturating_sub(self.goal_dist.len()));
+        self.goal_dist0.reserve(num_objects.saturating_sub(self.goal_dist0.len()));
         self.grid.reserve(num_objects);
     }
 
@@ -231,6 +241,13 @@ impl World {
         self.episode_return.resize(na, 0.0);
         self.was_off_road.clear();
         self.was_off_road.resize(na, false);
+        self.goal_dist.clear();
+        self.goal_dist0.clear();
+        for a in 0..na {
+            let d = self.goal_distance(self.agents[a] as usize);
+            self.goal_dist.push(d);
+            self.goal_dist0.push(d.max(GOAL_PROGRESS_MIN_SCALE_M));
+        }
         for a in 1..na {
             if !self.present[self.agents[a] as usize] {
                 self.done[a] = true;
@@ -244,6 +261,14 @@ impl World {
                 self.ego_ignore[j] = true;
             }
         }
+    }
+
+    /// Distance from object `j` to its goal.
+    #[inline]
+    fn goal_distance(&self, j: usize) -> f32 {
+        let o = &self.scene.objects;
+        let (dx, dy) = (o.goal_x[j] - self.x[j], o.goal_y[j] - self.y[j]);
+        (dx * dx + dy * dy).sqrt()
     }
 
     #[inline]
@@ -406,6 +431,11 @@ impl World {
             if goal {
                 r += rw.goal;
             }
+            if rw.goal_progress != 0.0 {
+                let d = (gx * gx + gy * gy).sqrt();
+                r += rw.goal_progress * (self.goal_dist[a] - d) / self.goal_dist0[a];
+                self.goal_dist[a] = d;
+            }
             self.events[a] = StepEvents { collided_with: hit, off_road, goal };
             self.reward[a] = r;
             self.episode_return[a] += r;
@@ -417,5 +447,47 @@ impl World {
                 self.present[self.agents[a] as usize] = false;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::RewardConfig;
+    use crate::perturb::{Perturbation, apply};
+    use crate::testkit::{Car, compile, straight_road};
+    use crate::world::dynamics::encode_action;
+
+    /// Ego alone on a straight road at 10 m/s; its goal is 80 m ahead (log step 10 → 90).
+    fn run(reward: RewardConfig, accel: f32) -> (f32, bool, usize) {
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5));
+        let cfg = SimConfig { reward, ..SimConfig::default() };
+        let mut w = World::new(cfg, &apply(&scene, &Perturbation::ZERO).unwrap());
+        let a = encode_action(accel, 0.0);
+        let mut goal = false;
+        while !w.is_over() {
+            w.step(&[a]);
+            goal |= w.events[0].goal;
+        }
+        (w.episode_return[0], goal, w.step_idx)
+    }
+
+    #[test]
+    fn goal_progress_shaping_is_a_potential_difference() {
+        let sparse = RewardConfig::default();
+        let shaped = RewardConfig { goal_progress: 2.0, ..sparse };
+        // Holding 10 m/s: at step 79 the ego is 79 m along, 1 m from the goal, which ends the
+        // episode. Sparse: the goal reward alone. Shaped: + 2 · (80 − 1)/80 on top.
+        let (r0, g0, k0) = run(sparse, 0.0);
+        assert!(g0 && k0 == 79, "goal {g0} at step {k0}");
+        assert_eq!(r0, 0.5);
+        let (r1, g1, k1) = run(shaped, 0.0);
+        assert!(g1 && k1 == 79);
+        assert!((r1 - (0.5 + 2.0 * 79.0 / 80.0)).abs() < 1e-3, "{r1}");
+        // Braking at 4 m/s² from 10 m/s stops after 12.5 m (the bicycle model integrates the
+        // mean speed exactly): no goal, shaping 2 · 12.5/80.
+        let (r2, g2, _) = run(shaped, -4.0);
+        assert!(!g2);
+        assert!((r2 - 2.0 * 12.5 / 80.0).abs() < 1e-3, "{r2}");
     }
 }
