@@ -14,6 +14,7 @@
 
 use tpsp_policy::Policy;
 use tpsp_proto::chunk::ChunkWriter;
+use tpsp_proto::telemetry::PHASE_TARGET;
 use tpsp_sim::perturb::EpisodeInit;
 use tpsp_sim::rng::Rng;
 use tpsp_sim::vec_env::{EpisodeStart, FinishedEpisode, VecEnv};
@@ -110,13 +111,6 @@ pub struct Collector {
     pub pair_counts: PairCounts,
 }
 
-/// Time spent per phase while filling chunks (seconds).
-#[derive(Clone, Copy, Debug, Default)]
-pub struct CollectTimes {
-    pub inference_s: f64,
-    pub sim_s: f64,
-}
-
 impl Collector {
     /// The hook for `VecEnv::new`: records the plan of env `e` (launched by the first `fill`)
     /// and returns its start.
@@ -181,7 +175,6 @@ impl Collector {
         num_steps: usize,
         mut hook: impl FnMut(usize) -> Planned,
         finished: &mut Vec<FinishedEpisode>,
-        times: &mut CollectTimes,
     ) -> anyhow::Result<()> {
         let e_n = venv.num_envs();
         let d = venv.obs_dim();
@@ -201,7 +194,7 @@ impl Collector {
             self.launch(e, venv);
         }
         for t in 0..num_steps {
-            let t0 = std::time::Instant::now();
+            let inference = tracing::info_span!(target: PHASE_TARGET, "actor.inference").entered();
             for (u, r) in self.uniforms.iter_mut().zip(&mut self.rngs) {
                 *u = r.f32();
             }
@@ -220,11 +213,12 @@ impl Collector {
                     &mut self.shadow_values,
                 )?;
             }
-            let t1 = std::time::Instant::now();
+            drop(inference);
             w.obs_row_mut(t).copy_from_slice(&venv.obs);
             w.actions_row_mut(t).copy_from_slice(&self.actions);
             w.logp_row_mut(t).copy_from_slice(&self.logp);
             w.value_row_mut(t).copy_from_slice(&self.values);
+            let sim = tracing::info_span!(target: PHASE_TARGET, "actor.sim").entered();
             {
                 let planned = &mut self.planned;
                 venv.step(&self.actions, |e| record(planned, e, hook(e)));
@@ -256,7 +250,7 @@ impl Collector {
                 self.complete(e);
                 self.launch(e, venv);
             }
-            let t2 = std::time::Instant::now();
+            drop(sim);
             w.reward_row_mut(t).copy_from_slice(&venv.rewards);
             w.done_row_mut(t).copy_from_slice(&venv.terminated);
             w.truncated_row_mut(t).copy_from_slice(&venv.truncated);
@@ -272,6 +266,7 @@ impl Collector {
             let tv = w.trunc_value_row_mut(t);
             tv.fill(0.0);
             if !self.trunc_idx.is_empty() {
+                let _inference = tracing::info_span!(target: PHASE_TARGET, "actor.inference").entered();
                 let k = self.trunc_idx.len();
                 self.trunc_values.resize(k, 0.0);
                 self.scratch_actions.resize(k, 0);
@@ -289,13 +284,12 @@ impl Collector {
                 }
             }
             finished.extend_from_slice(&venv.finished);
-            times.inference_s += (t1 - t0).as_secs_f64();
-            times.sim_s += (t2 - t1).as_secs_f64();
         }
         // Bootstrap row T.
-        let t0 = std::time::Instant::now();
-        policy.act(&venv.obs, e_n, &mut Rng::new(0), &mut self.actions, &mut self.logp, &mut self.values)?;
-        times.inference_s += t0.elapsed().as_secs_f64();
+        {
+            let _inference = tracing::info_span!(target: PHASE_TARGET, "actor.inference").entered();
+            policy.act(&venv.obs, e_n, &mut Rng::new(0), &mut self.actions, &mut self.logp, &mut self.values)?;
+        }
         w.obs_row_mut(num_steps).copy_from_slice(&venv.obs);
         w.value_row_mut(num_steps).copy_from_slice(&self.values);
         Ok(())

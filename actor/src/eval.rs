@@ -1,10 +1,12 @@
-//! Evaluation rollouts (`actor eval`): the greedy policy on the first N scenes of a source,
-//! with NC, DAC, TTC, EP, goal, collision and off-road reported as percentages over episodes.
+//! Evaluation rollouts (`actor eval`): the policy on the first N scenes of a source, greedy
+//! (the most likely action) or sampled from a seeded stream, with NC, DAC, TTC, EP, goal,
+//! collision and off-road reported as percentages over episodes.
 
 use serde::Serialize;
 use tpsp_policy::Policy;
 use tpsp_sim::SimConfig;
 use tpsp_sim::perturb::{Perturbation, apply};
+use tpsp_sim::rng::Rng;
 use tpsp_sim::source::SceneSource;
 use tpsp_sim::vec_env::{EpisodeStart, VecEnv};
 
@@ -17,6 +19,9 @@ pub struct EvalEpisode {
     pub goal: bool,
     pub collided: bool,
     pub off_road: bool,
+    /// How the collision happened (stopped_ego, stopped_track, active_rear, active_front,
+    /// active_lateral), if there was one.
+    pub collision_kind: Option<tpsp_sim::metrics::CollisionKind>,
     pub nc: f32,
     pub dac: f32,
     pub ttc: f32,
@@ -29,6 +34,8 @@ pub struct EvalEpisode {
 pub struct EvalReport {
     pub policy_version: u64,
     pub scenes: String,
+    /// `greedy`, or `sampled (seed N)`.
+    pub actions: String,
     pub episodes: usize,
     pub nc: f64,
     pub dac: f64,
@@ -45,8 +52,10 @@ pub struct EvalReport {
 impl EvalReport {
     /// A small fixed-width table.
     pub fn table(&self) -> String {
-        let mut s =
-            format!("evaluation of policy v{} on {} ({} episodes)\n", self.policy_version, self.scenes, self.episodes);
+        let mut s = format!(
+            "evaluation of policy v{} on {} ({} episodes, {} actions)\n",
+            self.policy_version, self.scenes, self.episodes, self.actions
+        );
         s.push_str("  NC      DAC     TTC     EP      goal    collision  off-road  return\n");
         s.push_str(&format!(
             "  {:<7.1} {:<7.1} {:<7.1} {:<7.1} {:<7.1} {:<10.1} {:<9.1} {:.3}\n",
@@ -56,8 +65,10 @@ impl EvalReport {
     }
 }
 
-/// Evaluate `policy` greedily on scenes 0..episodes of `source` (cycled if it is smaller).
-/// All scenes are loaded first, so a bad scene is an error before any episode runs.
+/// Evaluate `policy` on scenes 0..episodes of `source` (cycled if it is smaller): greedily, or
+/// with actions sampled from `Rng::new(seed)` when `sample` is `Some(seed)`. All scenes are
+/// loaded first, so a bad scene is an error before any episode runs.
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     policy: &Policy,
     policy_version: u64,
@@ -66,6 +77,7 @@ pub fn evaluate(
     episodes: usize,
     sim: SimConfig,
     threads: usize,
+    sample: Option<u64>,
 ) -> anyhow::Result<EvalReport> {
     anyhow::ensure!(episodes > 0, "--episodes must be ≥ 1");
     let mut starts = Vec::with_capacity(episodes);
@@ -92,8 +104,12 @@ pub fn evaluate(
     let (mut logp, mut value) = (vec![0.0f32; num_envs], vec![0.0f32; num_envs]);
     let mut results: Vec<Option<EvalEpisode>> = vec![None; episodes];
     let mut ended_k: Vec<usize> = Vec::new();
+    let mut rng = sample.map(Rng::new);
     while results.iter().any(Option::is_none) {
-        policy.act_greedy(&venv.obs, num_envs, &mut actions, &mut logp, &mut value)?;
+        match rng.as_mut() {
+            Some(rng) => policy.act(&venv.obs, num_envs, rng, &mut actions, &mut logp, &mut value)?,
+            None => policy.act_greedy(&venv.obs, num_envs, &mut actions, &mut logp, &mut value)?,
+        }
         ended_k.clear();
         venv.step(&actions, |e| {
             ended_k.push(running[e]);
@@ -111,6 +127,7 @@ pub fn evaluate(
                 goal: f.goal,
                 collided: f.collided,
                 off_road: f.off_road,
+                collision_kind: m.collision_kind,
                 nc: m.nc,
                 dac: m.dac,
                 ttc: m.ttc,
@@ -125,6 +142,7 @@ pub fn evaluate(
     Ok(EvalReport {
         policy_version,
         scenes: spec.to_string(),
+        actions: sample.map_or_else(|| "greedy".to_string(), |s| format!("sampled (seed {s})")),
         episodes: out.len(),
         nc: pct(&|e| e.nc as f64),
         dac: pct(&|e| e.dac as f64),
@@ -137,4 +155,36 @@ pub fn evaluate(
         km: out.iter().map(|e| e.km as f64).sum(),
         per_episode: out,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use tpsp_policy::PolicyConfig;
+
+    fn run(sample: Option<u64>) -> EvalReport {
+        let policy = Policy::new(PolicyConfig::default(), 3, &Device::Cpu).unwrap();
+        let spec = "gen:*@700..710";
+        let source = SceneSource::parse(spec).unwrap();
+        evaluate(&policy, 1, &source, spec, 10, SimConfig::default(), 1, sample).unwrap()
+    }
+
+    fn outcomes(r: &EvalReport) -> Vec<(u32, u32)> {
+        r.per_episode.iter().map(|e| (e.length, e.episode_return.to_bits())).collect()
+    }
+
+    /// Greedy and seeded-sampled evaluations are each reproducible, and sampling changes the
+    /// rollouts (a fresh policy's most likely action is one fixed action; samples are not).
+    #[test]
+    fn greedy_and_sampled_are_reproducible_and_differ() {
+        let (g1, g2) = (run(None), run(None));
+        let (s1, s2, s3) = (run(Some(5)), run(Some(5)), run(Some(6)));
+        assert_eq!((g1.actions.as_str(), s1.actions.as_str()), ("greedy", "sampled (seed 5)"));
+        assert_eq!(outcomes(&g1), outcomes(&g2));
+        assert_eq!(outcomes(&s1), outcomes(&s2));
+        assert_ne!(outcomes(&g1), outcomes(&s1));
+        assert_ne!(outcomes(&s1), outcomes(&s3));
+        assert_eq!(s1.episodes, 10);
+    }
 }

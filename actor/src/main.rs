@@ -9,12 +9,13 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
-use tpsp_actor::collect::{CollectTimes, Collector, PairPlan, Planned};
+use tpsp_actor::collect::{Collector, PairPlan, Planned};
 use tpsp_policy::Policy;
 use tpsp_proto::chunk::{ChunkLayout, ChunkMeta, ChunkWriter};
 use tpsp_proto::client::{CoordinatorClient, connect, fetch_policy};
 use tpsp_proto::config::RunConfig;
 use tpsp_proto::shm::ChunkPublisher;
+use tpsp_proto::telemetry;
 use tpsp_proto::v1;
 use tpsp_sim::perturb::{Perturbation, apply};
 use tpsp_sim::source::SceneSource;
@@ -49,6 +50,9 @@ enum Cmd {
         obs: String,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Sample actions from the policy with this seed instead of taking the most likely one.
+        #[arg(long)]
+        sample: Option<u64>,
     },
 }
 
@@ -64,13 +68,11 @@ struct Args {
 }
 
 fn main() -> std::process::ExitCode {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false).init();
+    let phases = telemetry::init("info", telemetry::LogTo::Stdout);
     let result = match Cli::parse().cmd {
-        Cmd::Run(args) => run(args),
-        Cmd::Eval { policy, scenes, episodes, out, obs, threads } => {
-            eval(&policy, &scenes, episodes, out.as_deref(), &obs, threads)
+        Cmd::Run(args) => run(args, &phases),
+        Cmd::Eval { policy, scenes, episodes, out, obs, threads, sample } => {
+            eval(&policy, &scenes, episodes, out.as_deref(), &obs, threads, sample)
         }
     };
     match result {
@@ -90,6 +92,7 @@ fn eval(
     out: Option<&std::path::Path>,
     obs: &str,
     threads: usize,
+    sample: Option<u64>,
 ) -> Result<()> {
     let layout =
         tpsp_sim::ObsLayout::preset(obs).with_context(|| format!("unknown --obs {obs:?} (default | gpudrive)"))?;
@@ -98,7 +101,7 @@ fn eval(
         .with_context(|| format!("loading {}", policy.display()))?;
     let source = SceneSource::parse(scenes)?;
     let sim = tpsp_sim::SimConfig { obs: layout, ..Default::default() };
-    let report = tpsp_actor::eval::evaluate(&p, meta.policy_version, &source, scenes, episodes, sim, threads)?;
+    let report = tpsp_actor::eval::evaluate(&p, meta.policy_version, &source, scenes, episodes, sim, threads, sample)?;
     print!("{}", report.table());
     if let Some(path) = out {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
@@ -154,7 +157,7 @@ fn episode_summary(f: &FinishedEpisode, scene_id: &str, version: u64) -> v1::Epi
     }
 }
 
-fn run(args: Args) -> Result<()> {
+fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     // A runtime thread of its own: tonic's connection tasks must run while the sim loop works.
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let mut client: CoordinatorClient = rt.block_on(connect(&args.coordinator, Duration::from_secs(60)))?;
@@ -289,7 +292,10 @@ fn run(args: Args) -> Result<()> {
     let mut scene_ids: Vec<String> = vec![String::new(); num_envs];
     let mut ended_ids: Vec<String> = Vec::new();
     let mut next = |e: usize, ids: &mut Vec<String>, ended: Option<&mut Vec<String>>| -> Planned {
-        match scene_rx.blocking_recv() {
+        let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.scene_wait").entered();
+        let got = scene_rx.blocking_recv();
+        drop(wait);
+        match got {
             Some((s, id)) => {
                 let old = std::mem::replace(&mut ids[e], id);
                 if let Some(ended) = ended {
@@ -313,9 +319,7 @@ fn run(args: Args) -> Result<()> {
     let chunk = ChunkLayout::new(num_envs, num_steps, layout.dim())?;
     let mut publisher = ChunkPublisher::open(&join.run_id, args.id, chunk.total_bytes())?;
     let mut finished = Vec::new();
-    let mut times = CollectTimes::default();
     let (mut seq, t_start) = (0u64, Instant::now());
-    let mut publish_s = 0.0;
     while !stop.load(Ordering::SeqCst) && !publisher.termination_requested() {
         while let Ok(Control::Policy(v, bytes)) = ctl_rx.try_recv() {
             match policy.load_weights_from(&bytes) {
@@ -326,7 +330,9 @@ fn run(args: Args) -> Result<()> {
                 Err(e) => tracing::error!("policy version {v} refused: {e}"),
             }
         }
+        let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.loan_wait").entered();
         let mut loan = publisher.loan(chunk.total_bytes())?;
+        drop(wait);
         let meta = ChunkMeta { run_id_hash: join.run_id_hash, actor_id: args.id, policy_version: version, seq_no: seq };
         let mut w = ChunkWriter::new(loan.bytes_mut(), chunk, &meta)?;
         finished.clear();
@@ -338,12 +344,20 @@ fn run(args: Args) -> Result<()> {
             num_steps,
             |e| next(e, &mut scene_ids, Some(&mut ended_ids)),
             &mut finished,
-            &mut times,
         )?;
         w.finish();
-        let t0 = Instant::now();
-        publisher.publish(loan)?;
-        publish_s += t0.elapsed().as_secs_f64();
+        {
+            let _publish = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.publish").entered();
+            if let Err(e) = publisher.publish(loan) {
+                // At the end of a run the learner may stop first: not an error once we are told
+                // to stop too.
+                if stop.load(Ordering::SeqCst) || publisher.termination_requested() {
+                    tracing::info!("last chunk not delivered while stopping: {e}");
+                    break;
+                }
+                return Err(e.into());
+            }
+        }
         seq += 1;
         let reports: Vec<v1::EpisodeSummary> =
             finished.iter().zip(&ended_ids).map(|(f, id)| episode_summary(f, id, version)).collect();
@@ -367,9 +381,11 @@ fn run(args: Args) -> Result<()> {
                 seq,
                 version,
                 "perf/env_steps_per_s" = (seq as usize * num_envs * num_steps) as f64 / el,
-                "perf/inference_fraction" = times.inference_s / el,
-                "perf/sim_fraction" = times.sim_s / el,
-                "perf/publish_fraction" = publish_s / el,
+                "perf/inference_fraction" = phases.seconds("actor.inference") / el,
+                "perf/sim_fraction" = phases.seconds("actor.sim") / el,
+                "perf/scene_wait_fraction" = phases.seconds("actor.scene_wait") / el,
+                "perf/loan_wait_fraction" = phases.seconds("actor.loan_wait") / el,
+                "perf/publish_fraction" = phases.seconds("actor.publish") / el,
                 pairs_started = collector.pair_counts.started,
                 pairs_skipped = collector.pair_counts.skipped,
                 shadow_steps = collector.pair_counts.shadow_steps,
@@ -377,7 +393,7 @@ fn run(args: Args) -> Result<()> {
             );
         }
     }
-    tracing::info!(seq, "stopping");
+    tracing::info!(seq, phases = %phases.fractions(), "stopping");
     drop(rt);
     Ok(())
 }

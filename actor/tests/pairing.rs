@@ -2,7 +2,7 @@
 //! rollout are bit-identical and Δξ = 0 exactly; with a real z they differ.
 
 use candle_core::Device;
-use tpsp_actor::collect::{CollectTimes, Collector, PairPlan, Planned, ThreatPair};
+use tpsp_actor::collect::{Collector, PairPlan, Planned, ThreatPair};
 use tpsp_policy::{Policy, PolicyConfig};
 use tpsp_proto::chunk::{AlignedBuf, ChunkLayout, ChunkMeta, ChunkWriter};
 use tpsp_sim::perturb::{EgoPerturbation, ObjectPerturbation, apply};
@@ -40,11 +40,11 @@ fn run_pairs(
     .unwrap();
     let layout = ChunkLayout::new(E, T, SimConfig::default().obs.dim()).unwrap();
     let mut buf = AlignedBuf::zeroed(layout.total_bytes());
-    let (mut finished, mut times) = (Vec::new(), CollectTimes::default());
+    let mut finished = Vec::new();
     for seq in 0..chunks {
         let meta = ChunkMeta { seq_no: seq as u64, ..Default::default() };
         let mut w = ChunkWriter::new(buf.as_bytes_mut(), layout, &meta).unwrap();
-        collector.fill(&mut venv, &policy, &mut w, T, |_| plan(), &mut finished, &mut times).unwrap();
+        collector.fill(&mut venv, &policy, &mut w, T, |_| plan(), &mut finished).unwrap();
     }
     (std::mem::take(&mut collector.pairs), collector.pair_counts)
 }

@@ -68,6 +68,9 @@ enum Cmd {
         /// Where to write the JSON report (default: next to the policy, eval-<stem>.json).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Sample actions with this seed instead of taking the most likely one (greedy).
+        #[arg(long)]
+        sample: Option<u64>,
     },
     /// Write PNG learning curves of a run directory to RUN_DIR/plots/.
     Plot { run_dir: PathBuf },
@@ -85,9 +88,7 @@ enum Cmd {
 
 fn main() -> ExitCode {
     // The progress line is the interface: logs below warnings only with RUST_LOG=info.
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    tpsp_proto::telemetry::init("warn", tpsp_proto::telemetry::LogTo::Stderr);
     match run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -106,14 +107,14 @@ fn run() -> Result<()> {
             rt.block_on(up(config, sets, env_steps, run_dir, resume, serve_only, addr, no_eval))
         }
         Cmd::Stats { addr, watch, json } => rt.block_on(stats(addr, watch, json)),
-        Cmd::Eval { policy, scenes, episodes, out } => {
+        Cmd::Eval { policy, scenes, episodes, out, sample } => {
             let out = out.unwrap_or_else(|| {
                 policy.with_file_name(format!(
                     "eval-{}.json",
                     policy.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
                 ))
             });
-            run_eval(&policy, &scenes, episodes, &out)
+            run_eval(&policy, &scenes, episodes, &out, sample)
         }
         Cmd::Plot { run_dir } => {
             let (_, ranges) = tpsp_coordinator::plot::plot(&run_dir)?;
@@ -435,30 +436,35 @@ async fn up(
                 continue;
             }
             eprintln!(
-                "coordinator: evaluating the {label} policy (v{version}) on {} ({} episodes)",
+                "coordinator: evaluating the {label} policy (v{version}) on {} ({} episodes), greedy and sampled",
                 cfg.run.eval_scenes, cfg.run.eval_episodes
             );
-            run_eval(
-                &policy,
-                &cfg.run.eval_scenes,
-                cfg.run.eval_episodes as usize,
-                &root.join("eval").join(format!("{label}.json")),
-            )?;
+            // Greedy (the most likely action), and sampled as in training: with 91 actions the
+            // two can differ a lot, so both are reported.
+            for (suffix, sample) in [("", None), ("-sampled", Some(cfg.run.seed))] {
+                run_eval(
+                    &policy,
+                    &cfg.run.eval_scenes,
+                    cfg.run.eval_episodes as usize,
+                    &root.join("eval").join(format!("{label}{suffix}.json")),
+                    sample,
+                )?;
+            }
         }
     }
     Ok(())
 }
 
 /// Run `actor eval` as a child process, its table on our stdout.
-fn run_eval(policy: &Path, scenes: &str, episodes: usize, out: &Path) -> Result<()> {
+fn run_eval(policy: &Path, scenes: &str, episodes: usize, out: &Path, sample: Option<u64>) -> Result<()> {
     let actor = sibling_binary("actor");
-    let status = std::process::Command::new(&actor)
-        .args(["eval", "--policy"])
-        .arg(policy)
-        .args(["--scenes", scenes, "--episodes", &episodes.to_string(), "--out"])
-        .arg(out)
-        .status()
-        .with_context(|| format!("starting {}", actor.display()))?;
+    let mut cmd = std::process::Command::new(&actor);
+    cmd.args(["eval", "--policy"]).arg(policy);
+    cmd.args(["--scenes", scenes, "--episodes", &episodes.to_string(), "--out"]).arg(out);
+    if let Some(seed) = sample {
+        cmd.args(["--sample", &seed.to_string()]);
+    }
+    let status = cmd.status().with_context(|| format!("starting {}", actor.display()))?;
     if !status.success() {
         bail!("actor eval failed ({status})");
     }

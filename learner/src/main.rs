@@ -17,6 +17,7 @@ use tpsp_proto::chunk::{ChunkView, Expectation};
 use tpsp_proto::client::{CoordinatorClient, connect};
 use tpsp_proto::config::RunConfig;
 use tpsp_proto::shm::ChunkSubscriber;
+use tpsp_proto::telemetry;
 use tpsp_proto::v1;
 use tpsp_sim::rng::Rng;
 
@@ -34,10 +35,8 @@ struct Args {
 }
 
 fn main() -> std::process::ExitCode {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false).init();
-    match run(Args::parse()) {
+    let phases = telemetry::init("info", telemetry::LogTo::Stdout);
+    match run(Args::parse(), &phases) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
@@ -63,7 +62,7 @@ fn save_checkpoint(dir: &Path, policy: &Policy, opt: &AdamW, meta: &SnapshotMeta
     Ok(())
 }
 
-fn run(args: Args) -> Result<()> {
+fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     // One runtime thread drives heartbeats while the main thread trains.
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let mut client: CoordinatorClient = rt.block_on(connect(&args.coordinator, Duration::from_secs(60)))?;
@@ -163,12 +162,11 @@ fn run(args: Args) -> Result<()> {
     let mut batcher = Batcher::default();
     let (mut dropped_bad, mut dropped_stale) = (0u64, 0u64);
     let (mut chunk_version_min, mut chunk_version_max) = (u64::MAX, 0u64);
-    let (mut wait_s, mut update_s) = (0.0f64, 0.0f64);
-    let t_start = Instant::now();
     while !stop.load(Ordering::SeqCst) && !sub.termination_requested() {
-        let t0 = Instant::now();
+        let recv = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.recv").entered();
         let got = match sub.recv_timeout(Duration::from_millis(200), |bytes| match ChunkView::parse(bytes, &expect) {
             Ok(c) => {
+                let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
                 if c.policy_version() + l.max_policy_lag < version {
                     dropped_stale += 1;
                 } else {
@@ -190,12 +188,13 @@ fn run(args: Args) -> Result<()> {
             }
             Err(e) => return Err(e.into()),
         };
-        wait_s += t0.elapsed().as_secs_f64();
+        drop(recv);
         if got.is_none() || batch.len() < l.batch_size as usize {
             continue;
         }
         env_steps += batch.len() as u64;
         let t1 = Instant::now();
+        let update_span = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.update").entered();
         if !l.frozen {
             let st = update(&policy, &mut opt, &batch, &ppo, &mut rng, &device)?;
             tracing::info!(
@@ -211,14 +210,18 @@ fn run(args: Args) -> Result<()> {
                 "ppo update"
             );
         }
+        drop(update_span);
         let dt = t1.elapsed().as_secs_f64();
-        update_s += dt;
-        let elapsed = t_start.elapsed().as_secs_f64();
+        let elapsed = phases.wall().as_secs_f64().max(1e-9);
+        let (recv_s, ingest_s) = (phases.seconds("learner.recv"), phases.seconds("learner.ingest"));
         tracing::info!(
             version,
             "perf/update_samples_per_s" = batch.len() as f64 / dt.max(1e-9),
-            "perf/wait_fraction" = wait_s / elapsed.max(1e-9),
-            "perf/update_fraction" = update_s / elapsed.max(1e-9),
+            // Waiting for chunks: time in recv less the time spent taking them in.
+            "perf/wait_fraction" = (recv_s - ingest_s) / elapsed,
+            "perf/ingest_fraction" = ingest_s / elapsed,
+            "perf/update_fraction" = phases.seconds("learner.update") / elapsed,
+            "perf/publish_fraction" = phases.seconds("learner.publish") / elapsed,
             dropped_bad,
             dropped_stale,
             chunk_version_min,
@@ -228,13 +231,16 @@ fn run(args: Args) -> Result<()> {
         (chunk_version_min, chunk_version_max) = (u64::MAX, 0);
         batch.clear();
         version += 1;
-        publish(&mut client, &policy, version, env_steps)?;
+        {
+            let _publish = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.publish").entered();
+            publish(&mut client, &policy, version, env_steps)?;
+        }
         if version % l.checkpoint_every.max(1) == 0 {
             save_checkpoint(&ckpt_dir, &policy, &opt, &SnapshotMeta { policy_version: version, env_steps })?;
         }
     }
     save_checkpoint(&ckpt_dir, &policy, &opt, &SnapshotMeta { policy_version: version, env_steps })?;
-    tracing::info!(version, dropped_bad, dropped_stale, "stopping");
+    tracing::info!(version, dropped_bad, dropped_stale, phases = %phases.fractions(), "stopping");
     if dropped_bad > 0 {
         tracing::warn!("{dropped_bad} bad chunks were dropped during the run");
     }

@@ -138,12 +138,14 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     );
 
     // The evaluation of the initial and the final policy.
-    for label in ["initial", "final"] {
+    for label in ["initial", "final", "initial-sampled", "final-sampled"] {
         let p = run_dir.join("eval").join(format!("{label}.json"));
         let j: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
                 .expect("eval JSON");
         assert_eq!(j["episodes"], 8, "{j}");
+        let sampled = label.ends_with("-sampled");
+        assert_eq!(j["actions"].as_str().unwrap_or("").starts_with("sampled"), sampled, "{label}: {}", j["actions"]);
         for k in ["nc", "dac", "ttc", "ep", "goal", "collision", "off_road"] {
             let v = j[k].as_f64().unwrap_or(-1.0);
             assert!((0.0..=100.0).contains(&v), "{k} = {v}");
