@@ -19,7 +19,7 @@ simulator); without it, synthetic
 rows with the same occupancy as the simulator's (≈2.7 of 16 partner slots, ≈57 of 64 road
 slots valid, one-hot road types).
 
-Run: OMP_WAIT_POLICY=PASSIVE python3 bench/ppo_torch.py [--obs FILE] [--repeats N]
+Run: OMP_WAIT_POLICY=PASSIVE python3 bench/ppo_torch.py [--obs FILE] [--repeats N] [--compile]
 (OMP_WAIT_POLICY=PASSIVE is set here before torch is imported; with active OpenMP waiting,
 2-thread runs were sometimes ~20× slower on this machine, see STACK-NOTES.)
 """
@@ -106,6 +106,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--obs", help="raw f32 rows of D = 998 (policy_bench --dump-obs)")
     ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--compile", action="store_true", help="run the network through torch.compile (inductor)")
     args = ap.parse_args()
     repeats = max(7, args.repeats)
     torch.set_num_threads(2)
@@ -119,6 +120,8 @@ def main():
     if obs.shape[0] < 6400:
         raise SystemExit(f"need 6400 observation rows, got {obs.shape[0]}")
     net = Policy()
+    if args.compile:
+        net = torch.compile(net)
     valid_p = (obs[:, EGO:EGO + P * PARTNER].reshape(-1, P, PARTNER) != 0).any(-1).float().sum(1).mean()
     valid_r = (obs[:, EGO + P * PARTNER:].reshape(-1, R, ROAD) != 0).any(-1).float().sum(1).mean()
     print(f"ppo_torch: torch {torch.__version__}, {torch.get_num_threads()} threads, "
