@@ -122,6 +122,10 @@ pub struct RoadMap {
     pub segment_grid_xy: Vec<[f32; 2]>,
     /// Road-edge segments by bounding box (inflated by the edge half width).
     pub edge_grid: Grid,
+    /// Lane-centreline segments only, by centre (the drivable-area test); items index
+    /// `lane_grid_ends`, which holds each one's end points `[ax, ay, bx, by]` in grid order.
+    pub lane_grid: Grid,
+    pub lane_grid_ends: Vec<[f32; 4]>,
     /// `[min_x, min_y, max_x, max_y]` of the map and the object logs, padded by 60 m.
     pub bounds: [f32; 4],
 }
@@ -203,7 +207,29 @@ impl RoadMap {
             .map(|(a, b)| [a[0].min(b[0]) - h, a[1].min(b[1]) - h, a[0].max(b[0]) + h, a[1].max(b[1]) + h])
             .collect();
         let edge_grid = Grid::build(bounds, &edge_boxes);
-        RoadMap { polylines, segments, edges, segment_grid, segment_grid_xy, edge_grid, bounds }
+        let lanes: Vec<usize> = (0..segments.len()).filter(|&i| segments.kind[i] == RoadType::Lane).collect();
+        let lane_boxes: Vec<[f32; 4]> =
+            lanes.iter().map(|&i| [segments.cx[i], segments.cy[i], segments.cx[i], segments.cy[i]]).collect();
+        let lane_grid = Grid::build(bounds, &lane_boxes);
+        let lane_grid_ends = lane_grid
+            .items
+            .iter()
+            .map(|&k| {
+                let (a, b) = segments.ends(lanes[k as usize]);
+                [a[0], a[1], b[0], b[1]]
+            })
+            .collect();
+        RoadMap {
+            polylines,
+            segments,
+            edges,
+            segment_grid,
+            segment_grid_xy,
+            edge_grid,
+            lane_grid,
+            lane_grid_ends,
+            bounds,
+        }
     }
 }
 

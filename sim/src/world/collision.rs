@@ -6,7 +6,6 @@
 
 use crate::map::{CELL_M, RoadMap};
 use crate::math::{Obb, obb_segment_distance};
-use crate::scene::RoadType;
 
 /// Does the box touch any road-edge segment?
 pub fn touches_edge(map: &RoadMap, obb: &Obb) -> bool {
@@ -30,47 +29,49 @@ pub fn touches_edge(map: &RoadMap, obb: &Obb) -> bool {
     false
 }
 
-/// Radii (m) of the search for the nearest lane centreline in [`outside_drivable`]; a point with
-/// no lane centreline within the last one is outside.
-const LANE_SEARCH_RADII_M: [f32; 4] = [10.0, 20.0, 40.0, 80.0];
+/// A point with no lane centreline within this distance is outside the drivable area.
+const LANE_MAX_DISTANCE_M: f32 = 80.0;
+/// Half sides (m) of the search squares for the nearest lane centreline in [`outside_drivable`];
+/// the last one is exact up to [`LANE_MAX_DISTANCE_M`].
+const LANE_SEARCH_RADII_M: [f32; 4] = [10.0, 20.0, 40.0, LANE_MAX_DISTANCE_M + 0.5 * crate::map::MAX_SEGMENT_LEN_M];
 
 /// Is the point outside the drivable area? Our maps carry road edges and lane centrelines but
 /// no drivable polygons, so a point is outside when the straight line from it to the nearest
 /// point of a lane centreline crosses a road edge, or when no lane centreline lies within 80 m.
+/// The search runs over the lane-only grid in growing squares.
 /// A map without lane centrelines has no inside to tell from: no point is outside then.
 pub fn outside_drivable(map: &RoadMap, p: [f32; 2]) -> bool {
-    let seg = &map.segments;
-    let g = &map.segment_grid;
-    // Nearest lane-centreline point. Segments are binned by centre and are at most
-    // MAX_SEGMENT_LEN_M long, so a search square of half side r is exact once the best
-    // distance is within r − MAX_SEGMENT_LEN_M / 2.
+    let g = &map.lane_grid;
+    // Nearest lane-centreline point, over the lane-only grid. Segments are binned by centre and
+    // are at most MAX_SEGMENT_LEN_M long, so a search square of half side r is exact once the
+    // best distance is within r − MAX_SEGMENT_LEN_M / 2.
     let mut best: Option<(f32, [f32; 2])> = None;
     for r in LANE_SEARCH_RADII_M {
         let (x0, y0, x1, y1) = g.cell_range(&[p[0] - r, p[1] - r, p[0] + r, p[1] + r]);
         for cy in y0..=y1 {
-            for cx in x0..=x1 {
-                for &i in g.cell(cx, cy) {
-                    let i = i as usize;
-                    if seg.kind[i] != RoadType::Lane {
-                        continue;
-                    }
-                    let (a, b) = seg.ends(i);
-                    let q = closest_point_on_segment(p, a, b);
-                    let d = (q[0] - p[0]).hypot(q[1] - p[1]);
-                    if best.is_none_or(|(bd, _)| d < bd) {
-                        best = Some((d, q));
-                    }
+            // Cells x0..=x1 of a row are contiguous in the compressed-row layout.
+            let row = cy * g.nx;
+            let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
+            for &[ax, ay, bx, by] in &map.lane_grid_ends[lo..hi] {
+                let q = closest_point_on_segment(p, [ax, ay], [bx, by]);
+                let d2 = (q[0] - p[0]) * (q[0] - p[0]) + (q[1] - p[1]) * (q[1] - p[1]);
+                if best.is_none_or(|(bd2, _)| d2 < bd2) {
+                    best = Some((d2, q));
                 }
             }
         }
-        if best.is_some_and(|(d, _)| d <= r - 0.5 * crate::map::MAX_SEGMENT_LEN_M) {
+        let reach = r - 0.5 * crate::map::MAX_SEGMENT_LEN_M;
+        if best.is_some_and(|(d2, _)| d2 <= reach * reach) {
             break;
         }
     }
-    let Some((_, q)) = best else {
+    let Some((d2, q)) = best else {
         // No lane near: outside, unless the map has no lane centrelines at all.
-        return seg.kind.contains(&RoadType::Lane);
+        return !map.lane_grid_ends.is_empty();
     };
+    if d2 > LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M {
+        return true;
+    }
     // Does the sight line p–q cross a road edge?
     let e = &map.edge_grid;
     let (x0, y0, x1, y1) = e.cell_range(&[p[0].min(q[0]), p[1].min(q[1]), p[0].max(q[0]), p[1].max(q[1])]);
@@ -232,6 +233,61 @@ mod tests {
         for dy in [5.6, -6.0, 9.0, -30.0, 70.0, 200.0] {
             assert!(outside_drivable(map, [x + 30.0, y + dy]), "dy {dy} is off the road");
         }
+    }
+
+    /// The lane-grid search agrees with a brute-force nearest lane point over every segment, at
+    /// random points on and around generated maps of every family.
+    #[test]
+    fn outside_drivable_matches_brute_force() {
+        use crate::map::RoadMap;
+        use crate::scene::RoadType;
+        fn brute(map: &RoadMap, p: [f32; 2]) -> bool {
+            let seg = &map.segments;
+            let mut best: Option<(f32, [f32; 2])> = None;
+            for i in (0..seg.len()).filter(|&i| seg.kind[i] == RoadType::Lane) {
+                let (a, b) = seg.ends(i);
+                let q = closest_point_on_segment(p, a, b);
+                let d = (q[0] - p[0]).hypot(q[1] - p[1]);
+                if best.is_none_or(|(bd, _)| d < bd) {
+                    best = Some((d, q));
+                }
+            }
+            match best {
+                None => false,
+                Some((d, _)) if d > LANE_MAX_DISTANCE_M => true,
+                Some((_, q)) => map.edges.iter().any(|&(a, b)| segments_cross(p, q, a, b)),
+            }
+        }
+        let mut scenes: Vec<(String, std::sync::Arc<crate::Scene>)> = Vec::new();
+        let source = crate::source::SceneSource::parse("gen:*@0..10").unwrap();
+        for k in 0..source.len() {
+            scenes.push((source.id(k).unwrap(), source.get(k).unwrap()));
+        }
+        // The real WOMD maps too, where they are (read in place, never copied).
+        let real = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples");
+        match crate::source::SceneSource::parse(&format!("dir:{}", real.display())) {
+            Ok(src) => {
+                for k in 0..src.len() {
+                    scenes.push((src.id(k).unwrap(), src.get(k).unwrap()));
+                }
+            }
+            Err(e) => eprintln!("SKIP the real maps: {e}"),
+        }
+        let mut rng = crate::rng::Rng::new(11);
+        let (mut outside, mut total) = (0, 0);
+        for (id, scene) in &scenes {
+            let map = &scene.map;
+            let [x0, y0, x1, y1] = map.bounds;
+            for _ in 0..400 {
+                let p = [x0 + rng.f32() * (x1 - x0), y0 + rng.f32() * (y1 - y0)];
+                let (got, want) = (outside_drivable(map, p), brute(map, p));
+                assert_eq!(got, want, "{id} at {p:?}");
+                outside += got as usize;
+                total += 1;
+            }
+        }
+        // Both kinds of answer were exercised.
+        assert!(outside > total / 10 && outside < total * 9 / 10, "{outside} of {total} outside");
     }
 
     #[test]
