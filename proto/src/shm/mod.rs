@@ -1,11 +1,11 @@
 //! Trajectory transport over iceoryx2 shared memory on one host (ARCHITECTURE §1, §9): actors publish chunk bytes
 //! ([`crate::chunk`]) as `[u8]` slices written in place into loaned samples; the learner receives them zero-copy.
 //!
-//! One run uses three iceoryx2 services, all named from its run id:
+//! One run uses two event services and one trajectory service per actor, all named from its run id:
 //!
 //! | service | pattern | from → to | carries |
 //! |---|---|---|---|
-//! | `tpsp/<run_id>/trajectories` | publish-subscribe `[u8]` | actors → learner | chunks |
+//! | `tpsp/<run_id>/trajectories/<token>` | publish-subscribe `[u8]` | one actor → learner | chunks |
 //! | `tpsp/<run_id>/trajectories/to_learner` | event | actors → learner | `DATA` after each chunk; `hello(token)` |
 //! | `tpsp/<run_id>/trajectories/to_actors` | event | learner → actors | `ready(token)` |
 //!
@@ -18,6 +18,11 @@
 //! the subscriber, on a hello, checks that the service has publishers, calls `update_connections()`, and answers
 //! `ready(token)`. A send that reaches no subscriber (`send() == 0`, e.g. the learner went away) is an error
 //! ([`ShmError::NotDelivered`]), and the next publish repeats the handshake.
+//!
+//! **Fairness**: each actor publishes on a service of its own (named by its handshake token), and the learner opens
+//! a subscriber per service as actors say hello and receives from them round-robin. (One shared service would not
+//! do: iceoryx2 0.10's subscriber scans its publishers from the first each time, so a learner slower than its
+//! actors kept draining one actor while the other's chunks aged past `max_policy_lag` and were dropped.)
 //!
 //! **Process hygiene**: opening a port first removes the stale resources of dead nodes (`Node::list` +
 //! `try_remove_stale_resources`), and calls `node.wait(Duration::ZERO)` once so iceoryx2's SIGINT/SIGTERM handler
@@ -73,10 +78,8 @@ pub struct ShmConfig {
     /// memory. Default 1.
     pub max_subscribers: usize,
     /// Longest a publish blocks on a full subscriber buffer before it fails with [`ShmError::NotDelivered`].
-    /// Default 300 s. A learner that is slower than its actors drains one publisher's queue before the
-    /// next (iceoryx2 0.10's subscriber scans its connections from the first each time), so a slow
-    /// learner can leave an actor blocked for many update cycles; only a learner that stopped
-    /// draining altogether should fail the send.
+    /// Default 300 s: a learner that is slower than its actors keeps them blocked through its updates;
+    /// only a learner that stopped draining altogether should fail the send.
     pub send_timeout: Duration,
     /// Longest the first publish (or one after a failed delivery) waits for the handshake before it fails with
     /// [`ShmError::NotReady`]. Default 30 s.
@@ -144,7 +147,7 @@ fn ice<E: std::fmt::Debug>(op: &'static str) -> impl FnOnce(E) -> ShmError {
 
 /// Service names of one run.
 struct RunNames {
-    trajectories: ServiceName,
+    run_id: String,
     to_learner: ServiceName,
     to_actors: ServiceName,
 }
@@ -164,7 +167,13 @@ impl RunNames {
         let name = |suffix: &str| {
             ServiceName::new(&format!("tpsp/{run_id}/trajectories{suffix}")).map_err(ice("ServiceName::new"))
         };
-        Ok(Self { trajectories: name("")?, to_learner: name("/to_learner")?, to_actors: name("/to_actors")? })
+        Ok(Self { run_id: run_id.to_owned(), to_learner: name("/to_learner")?, to_actors: name("/to_actors")? })
+    }
+
+    /// The trajectory service of the actors with handshake token `token`.
+    fn trajectories(&self, token: EventId) -> Result<ServiceName, ShmError> {
+        ServiceName::new(&format!("tpsp/{}/trajectories/{}", self.run_id, token.as_value()))
+            .map_err(ice("ServiceName::new"))
     }
 }
 
@@ -206,12 +215,13 @@ type EventService = iceoryx2::service::port_factory::event::PortFactory<ShmServi
 fn open_trajectory_service(
     node: &Node<ShmService>,
     names: &RunNames,
+    token: EventId,
     cfg: &ShmConfig,
 ) -> Result<TrajectoryService, ShmError> {
     let Some(align) = Alignment::new(PAYLOAD_ALIGN) else {
         return Err(ShmError::Iceoryx { op: "Alignment::new", detail: "not a power of two".into() });
     };
-    node.service_builder(&names.trajectories)
+    node.service_builder(&names.trajectories(token)?)
         .publish_subscribe::<[u8]>()
         .payload_alignment(align)
         .enable_safe_overflow(false)

@@ -49,7 +49,7 @@ impl std::fmt::Debug for LoanedChunk {
     }
 }
 
-/// Publishes an actor's chunks to the run's trajectory service. Fields drop in order: ports, services, node.
+/// Publishes an actor's chunks to its trajectory service. Fields drop in order: ports, services, node.
 pub struct ChunkPublisher {
     publisher: Publisher<ShmService, [u8], ()>,
     to_learner: Notifier<ShmService>,
@@ -94,7 +94,7 @@ impl ChunkPublisher {
         // The listener exists before the publisher port, so no acknowledgement of this port can be missed.
         let from_learner = to_actors_service.listener_builder().create().map_err(ice("create listener"))?;
         let to_learner = to_learner_service.notifier_builder().create().map_err(ice("create notifier"))?;
-        let trajectories = open_trajectory_service(&node, &names, cfg)?;
+        let trajectories = open_trajectory_service(&node, &names, token_of(actor_id), cfg)?;
         let send_timeout = cfg.send_timeout;
         let publisher = trajectories
             .publisher_builder()

@@ -42,15 +42,27 @@ impl std::fmt::Debug for ReceivedChunk {
     }
 }
 
-/// Receives the chunks of every actor of a run. Fields drop in order: ports, services, node.
-pub struct ChunkSubscriber {
+/// One actor's trajectory service (or several actors', if their ids share a token) and our subscriber on it.
+/// Fields drop in order: port, then service.
+struct ActorPort {
+    token: usize,
     subscriber: Subscriber<ShmService, [u8], ()>,
+    service: TrajectoryService,
+}
+
+/// Receives the chunks of every actor of a run, round-robin over actors. Fields drop in order: ports, services,
+/// node.
+pub struct ChunkSubscriber {
+    actors: Vec<ActorPort>,
+    /// Where the next round-robin scan starts.
+    next_actor: usize,
     from_actors: Listener<ShmService>,
     to_actors: Notifier<ShmService>,
-    trajectories: TrajectoryService,
     _to_learner_service: EventService,
     _to_actors_service: EventService,
     node: Node<ShmService>,
+    names: RunNames,
+    cfg: ShmConfig,
     run_id: String,
     /// `pending_hellos[token]`: a hello with that token arrived and is not yet answered.
     pending_hellos: Vec<bool>,
@@ -64,8 +76,9 @@ impl std::fmt::Debug for ChunkSubscriber {
 }
 
 impl ChunkSubscriber {
-    /// Opens (or creates) the run's services with [`ShmConfig::default`] and a subscriber. Publishers that are
-    /// already waiting are connected on the first receive call.
+    /// Opens (or creates) the run's event services with [`ShmConfig::default`]. Each actor's trajectory service is
+    /// subscribed to when it first says hello; publishers already waiting are connected on the first receive
+    /// call.
     pub fn open(run_id: &str) -> Result<Self, ShmError> {
         Self::open_with(run_id, &ShmConfig::default())
     }
@@ -78,20 +91,16 @@ impl ChunkSubscriber {
         let to_learner_service = open_event_service(&node, &names.to_learner, cfg)?;
         let from_actors = to_learner_service.listener_builder().create().map_err(ice("create listener"))?;
         let to_actors = to_actors_service.notifier_builder().create().map_err(ice("create notifier"))?;
-        let trajectories = open_trajectory_service(&node, &names, cfg)?;
-        let subscriber = trajectories
-            .subscriber_builder()
-            .buffer_size(cfg.buffer_chunks.max(1))
-            .create()
-            .map_err(ice("create subscriber"))?;
         Ok(Self {
-            subscriber,
+            actors: Vec::new(),
+            next_actor: 0,
             from_actors,
             to_actors,
-            trajectories,
             _to_learner_service: to_learner_service,
             _to_actors_service: to_actors_service,
             node,
+            names,
+            cfg: *cfg,
             run_id: run_id.to_owned(),
             pending_hellos: vec![false; MAX_TOKEN + 1],
             has_pending_hellos: false,
@@ -115,8 +124,16 @@ impl ChunkSubscriber {
         let (pending, has_pending) = (&mut self.pending_hellos, &mut self.has_pending_hellos);
         self.from_actors.try_wait(|event| note_event(pending, has_pending, event)).map_err(ice("try_wait"))?;
         self.answer_hellos()?;
-        let sample = self.subscriber.receive().map_err(ice("receive"))?;
-        Ok(sample.map(|sample| ReceivedChunk { sample }))
+        // Round-robin: start after the actor that gave the last chunk.
+        let n = self.actors.len();
+        for i in 0..n {
+            let k = (self.next_actor + i) % n;
+            if let Some(sample) = self.actors[k].subscriber.receive().map_err(ice("receive"))? {
+                self.next_actor = (k + 1) % n;
+                return Ok(Some(ReceivedChunk { sample }));
+            }
+        }
+        Ok(None)
     }
 
     /// [`recv_timeout`](Self::recv_timeout) that returns the sample itself, to hold it past the call.
@@ -140,9 +157,9 @@ impl ChunkSubscriber {
         }
     }
 
-    /// Publishers currently registered with the run's trajectory service.
+    /// Publishers currently registered with the trajectory services of the actors that said hello.
     pub fn number_of_publishers(&self) -> usize {
-        self.trajectories.dynamic_config().number_of_publishers()
+        self.actors.iter().map(|a| a.service.dynamic_config().number_of_publishers()).sum()
     }
 
     /// True once SIGINT/SIGTERM was received.
@@ -150,24 +167,39 @@ impl ChunkSubscriber {
         super::termination_requested(&self.node)
     }
 
-    /// Connects to every publisher that said hello, then acknowledges each of them.
+    /// Subscribes to the service of every actor that said hello (once) and connects to its publishers, then
+    /// acknowledges each of them.
     fn answer_hellos(&mut self) -> Result<(), ShmError> {
         if !self.has_pending_hellos {
             return Ok(());
         }
         self.has_pending_hellos = false;
-        // A hello is sent only after its publisher port exists, so the service lists it now; if it lists none, the
-        // ports that said hello are gone again and there is nobody to acknowledge.
-        let has_publishers = self.number_of_publishers() > 0;
-        if has_publishers {
-            self.subscriber.update_connections().map_err(ice("update_connections"))?;
-        }
-        for (token, is_pending) in self.pending_hellos.iter_mut().enumerate() {
-            if std::mem::take(is_pending) && has_publishers {
+        for token in 0..self.pending_hellos.len() {
+            if !std::mem::take(&mut self.pending_hellos[token]) {
+                continue;
+            }
+            let k = match self.actors.iter().position(|a| a.token == token) {
+                Some(k) => k,
+                None => {
+                    let service = open_trajectory_service(&self.node, &self.names, EventId::new(token), &self.cfg)?;
+                    let subscriber = service
+                        .subscriber_builder()
+                        .buffer_size(self.cfg.buffer_chunks.max(1))
+                        .create()
+                        .map_err(ice("create subscriber"))?;
+                    self.actors.push(ActorPort { token, subscriber, service });
+                    self.actors.len() - 1
+                }
+            };
+            // A hello is sent only after its publisher port exists, so the service lists it now; if it lists none,
+            // the port that said hello is gone again and there is nobody to acknowledge.
+            let port = &self.actors[k];
+            if port.service.dynamic_config().number_of_publishers() > 0 {
+                port.subscriber.update_connections().map_err(ice("update_connections"))?;
                 self.to_actors.notify_with_custom_event_id(EventId::new(token)).map_err(ice("notify ready"))?;
             }
         }
-        tracing::debug!(run_id = %self.run_id, "answered trajectory publishers' hellos");
+        tracing::debug!(run_id = %self.run_id, actors = self.actors.len(), "answered trajectory publishers' hellos");
         Ok(())
     }
 }

@@ -182,7 +182,7 @@ fn subscriber_handshake_runs_inside_recv() {
     let mut subscriber = ChunkSubscriber::open(&run_id).unwrap();
     let mut publisher = ChunkPublisher::open(&run_id, 5, 1024).unwrap();
     assert!(publisher.wait_ready(Duration::from_millis(30)).is_err());
-    assert_eq!(subscriber.number_of_publishers(), 1);
+    assert_eq!(subscriber.number_of_publishers(), 0, "no hello taken in yet");
     let waiter = thread::spawn(move || publisher.wait_ready(Duration::from_secs(10)).map(|()| publisher));
     let deadline = std::time::Instant::now() + Duration::from_secs(10);
     while !waiter.is_finished() && std::time::Instant::now() < deadline {
@@ -190,6 +190,7 @@ fn subscriber_handshake_runs_inside_recv() {
     }
     let publisher = waiter.join().unwrap().unwrap();
     assert!(publisher.is_ready());
+    assert_eq!(subscriber.number_of_publishers(), 1);
 }
 
 #[test]
@@ -206,4 +207,55 @@ fn ports_are_send() {
     assert_send::<ChunkSubscriber>();
     assert_send::<LoanedChunk>();
     assert_send::<ReceivedChunk>();
+}
+
+/// Two actors that always have a chunk ready and a subscriber slower than both: it takes from them in turn
+/// (one shared service would let one actor's queue starve the other's).
+#[test]
+fn a_slow_subscriber_takes_from_every_actor_in_turn() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let run_id = unique_run_id("fair");
+    let mut subscriber = ChunkSubscriber::open(&run_id).unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    let cfg = ShmConfig { send_timeout: Duration::from_secs(5), ..ShmConfig::default() };
+    let publishers: Vec<_> = [20u32, 21]
+        .into_iter()
+        .map(|actor_id| {
+            let (run_id, stop) = (run_id.clone(), stop.clone());
+            thread::spawn(move || {
+                let mut publisher = ChunkPublisher::open_with(&run_id, actor_id, 4096, &cfg).unwrap();
+                while !stop.load(Ordering::SeqCst) {
+                    let mut loan = publisher.loan(64).unwrap();
+                    loan.bytes_mut()[..4].copy_from_slice(&actor_id.to_le_bytes());
+                    if publisher.publish(loan).is_err() {
+                        break;
+                    }
+                }
+            })
+        })
+        .collect();
+    let recv = |subscriber: &mut ChunkSubscriber| {
+        subscriber
+            .recv_timeout(Duration::from_secs(20), |b| u32::from_le_bytes(b[..4].try_into().unwrap()))
+            .unwrap()
+            .expect("chunk within 20 s")
+    };
+    // Until both are connected and their queues are full.
+    let mut seen = [false; 2];
+    while seen != [true; 2] {
+        seen[recv(&mut subscriber) as usize - 20] = true;
+    }
+    thread::sleep(Duration::from_millis(100));
+    let mut counts = [0usize; 2];
+    for _ in 0..40 {
+        counts[recv(&mut subscriber) as usize - 20] += 1;
+        thread::sleep(Duration::from_millis(5));
+    }
+    assert!(counts[0] >= 18 && counts[1] >= 18, "chunks per actor: {counts:?}");
+    stop.store(true, Ordering::SeqCst);
+    drop(subscriber);
+    for publisher in publishers {
+        publisher.join().unwrap();
+    }
 }
