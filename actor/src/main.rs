@@ -157,6 +157,10 @@ fn episode_summary(f: &FinishedEpisode, scene_id: &str, version: u64) -> v1::Epi
     }
 }
 
+/// After a failed delivery, how long to wait for word that the run is stopping (the learner may
+/// have stopped first) before treating it as an error.
+const STOP_NOTICE_WAIT: Duration = Duration::from_secs(5);
+
 fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     // A runtime thread of its own: tonic's connection tasks must run while the sim loop works.
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
@@ -291,6 +295,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     // moves the old id to `ended_ids` (hook calls come in the same order as `finished`).
     let mut scene_ids: Vec<String> = vec![String::new(); num_envs];
     let mut ended_ids: Vec<String> = Vec::new();
+    let stop_sim = stop.clone();
     let mut next = |e: usize, ids: &mut Vec<String>, ended: Option<&mut Vec<String>>| -> Planned {
         let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.scene_wait").entered();
         let got = scene_rx.blocking_recv();
@@ -302,6 +307,12 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                     ended.push(old);
                 }
                 s
+            }
+            // The control thread has stopped: at the end of a run (told to stop) that is the way
+            // out, mid-episode, so there is no chunk to finish; otherwise it is an error.
+            None if stop_sim.load(Ordering::SeqCst) => {
+                tracing::info!(phases = %phases.fractions(), "stopping: the run is over and no more scenes come");
+                std::process::exit(0);
             }
             None => {
                 tracing::error!("the scene queue closed: the control thread has stopped");
@@ -349,9 +360,14 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         {
             let _publish = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.publish").entered();
             if let Err(e) = publisher.publish(loan) {
-                // At the end of a run the learner may stop first: not an error once we are told
-                // to stop too.
-                if stop.load(Ordering::SeqCst) || publisher.termination_requested() {
+                // At the end of a run the learner may stop before we hear of it (the next
+                // heartbeat or our SIGTERM): not an error once we are told to stop too.
+                let told = |p: &ChunkPublisher| stop.load(Ordering::SeqCst) || p.termination_requested();
+                let deadline = Instant::now() + STOP_NOTICE_WAIT;
+                while !told(&publisher) && Instant::now() < deadline {
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+                if told(&publisher) {
                     tracing::info!("last chunk not delivered while stopping: {e}");
                     break;
                 }

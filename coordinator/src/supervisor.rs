@@ -155,9 +155,10 @@ impl Supervisor {
         Ok(events)
     }
 
-    /// Ask every child to stop (SIGTERM), wait up to `grace`, then kill what is left.
+    /// Ask every child to stop (SIGTERM), the last started first (actors before the learner they
+    /// feed), wait up to `grace`, then kill what is left.
     pub fn shutdown(&mut self, grace: Duration) {
-        for c in &mut self.children {
+        for c in self.children.iter_mut().rev() {
             c.next_start = None;
             if let Some(ch) = &c.child {
                 // No libc dependency: `kill -TERM` does the job on every Unix we target.
