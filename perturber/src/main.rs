@@ -38,6 +38,9 @@ struct Args {
     run_dir: Option<PathBuf>,
 }
 
+/// Most buffer candidates kept across failed PushBuffer calls.
+const MAX_UNSENT_CANDIDATES: usize = 4096;
+
 fn main() -> std::process::ExitCode {
     tpsp_proto::telemetry::init("info", tpsp_proto::telemetry::LogTo::Stdout);
     let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
@@ -171,8 +174,10 @@ async fn run(args: Args) -> Result<()> {
         tokio::spawn(async move {
             let mut csv = run_dir.as_ref().and_then(|d| open_csv(&d.join("perturber.csv")));
             let mut tick = tokio::time::interval(Duration::from_secs(2));
+            // Candidates a failed PushBuffer could not deliver, sent again with the next push.
+            let mut unsent: Vec<v1::BufferCandidate> = Vec::new();
             loop {
-                let mut candidates = Vec::new();
+                let mut candidates = std::mem::take(&mut unsent);
                 tokio::select! {
                     o = out_rx.recv() => match o {
                         Some(o) => {
@@ -191,7 +196,7 @@ async fn run(args: Args) -> Result<()> {
                                     checkpoint(&core, run_dir.as_ref(), u.num_updates);
                                 }
                             }
-                            candidates = o.candidates;
+                            candidates.extend(o.candidates);
                         }
                         None => return,
                     },
@@ -199,10 +204,20 @@ async fn run(args: Args) -> Result<()> {
                 }
                 let stats = core.lock().unwrap_or_else(|p| p.into_inner()).take_stats();
                 let worker_id = current_id.load(std::sync::atomic::Ordering::SeqCst);
-                let req = v1::PushBufferRequest { worker_id, candidates, stats: Some(stats) };
+                let req = v1::PushBufferRequest { worker_id, candidates: candidates.clone(), stats: Some(stats) };
                 match c.push_buffer(req).await {
                     Ok(r) => core.lock().unwrap_or_else(|p| p.into_inner()).set_run_env_steps(r.get_ref().env_steps),
-                    Err(e) => tracing::warn!("push_buffer: {e}"),
+                    Err(e) => {
+                        // Keep the newest MAX_UNSENT_CANDIDATES for the next push (the window's
+                        // stats are not resent: the next push carries the next window).
+                        let drop = candidates.len().saturating_sub(MAX_UNSENT_CANDIDATES);
+                        candidates.drain(..drop);
+                        tracing::warn!(
+                            "push_buffer: {e}; {} buffer candidates kept for the next push",
+                            candidates.len()
+                        );
+                        unsent = candidates;
+                    }
                 }
             }
         })
