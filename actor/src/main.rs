@@ -296,9 +296,12 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let mut scene_ids: Vec<String> = vec![String::new(); num_envs];
     let mut ended_ids: Vec<String> = Vec::new();
     let stop_sim = stop.clone();
+    // Set once the scene queue closed while stopping; the chunk being filled is then dropped.
+    let scenes_closed = std::cell::Cell::new(false);
+    let mut last_plan: Option<Planned> = None;
     let mut next = |e: usize, ids: &mut Vec<String>, ended: Option<&mut Vec<String>>| -> Planned {
         let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.scene_wait").entered();
-        let got = scene_rx.blocking_recv();
+        let got = if scenes_closed.get() { None } else { scene_rx.blocking_recv() };
         drop(wait);
         match got {
             Some((s, id)) => {
@@ -306,13 +309,14 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                 if let Some(ended) = ended {
                     ended.push(old);
                 }
+                last_plan = Some(s.clone());
                 s
             }
-            // The control thread has stopped: at the end of a run (told to stop) that is the way
-            // out, mid-episode, so there is no chunk to finish; otherwise it is an error.
-            None if stop_sim.load(Ordering::SeqCst) => {
-                tracing::info!(phases = %phases.fractions(), "stopping: the run is over and no more scenes come");
-                std::process::exit(0);
+            // The control thread has stopped because the run is over: the env gets a stand-in
+            // episode (the last plan again) until the chunk ends, and the chunk is dropped.
+            None if stop_sim.load(Ordering::SeqCst) && last_plan.is_some() => {
+                scenes_closed.set(true);
+                last_plan.clone().expect("checked above")
             }
             None => {
                 tracing::error!("the scene queue closed: the control thread has stopped");
@@ -341,7 +345,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                 Err(e) => tracing::error!("policy version {v} refused: {e}"),
             }
         }
-        let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.loan_wait").entered();
+        let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.loan").entered();
         let mut loan = publisher.loan(chunk.total_bytes())?;
         drop(wait);
         let meta = ChunkMeta { run_id_hash: join.run_id_hash, actor_id: args.id, policy_version: version, seq_no: seq };
@@ -356,6 +360,10 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             |e| next(e, &mut scene_ids, Some(&mut ended_ids)),
             &mut finished,
         )?;
+        if scenes_closed.get() {
+            tracing::info!("the run is over and no more scenes come: the last chunk is dropped");
+            break;
+        }
         w.finish();
         {
             let _publish = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.publish").entered();
@@ -400,7 +408,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                 "perf/inference_fraction" = phases.seconds("actor.inference") / el,
                 "perf/sim_fraction" = phases.seconds("actor.sim") / el,
                 "perf/scene_wait_fraction" = phases.seconds("actor.scene_wait") / el,
-                "perf/loan_wait_fraction" = phases.seconds("actor.loan_wait") / el,
+                "perf/loan_fraction" = phases.seconds("actor.loan") / el,
                 "perf/publish_fraction" = phases.seconds("actor.publish") / el,
                 pairs_started = collector.pair_counts.started,
                 pairs_skipped = collector.pair_counts.skipped,

@@ -162,6 +162,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let mut batcher = Batcher::default();
     let (mut dropped_bad, mut dropped_stale) = (0u64, 0u64);
     let (mut chunk_version_min, mut chunk_version_max) = (u64::MAX, 0u64);
+    let loop_start = phases.wall();
     while !stop.load(Ordering::SeqCst) && !sub.termination_requested() {
         let recv = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.recv").entered();
         let got = match sub.recv_timeout(Duration::from_millis(200), |bytes| match ChunkView::parse(bytes, &expect) {
@@ -212,7 +213,8 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         }
         drop(update_span);
         let dt = t1.elapsed().as_secs_f64();
-        let elapsed = phases.wall().as_secs_f64().max(1e-9);
+        // Shares of the time since the loop began (set-up and joining left out).
+        let elapsed = (phases.wall() - loop_start).as_secs_f64().max(1e-9);
         let (recv_s, ingest_s) = (phases.seconds("learner.recv"), phases.seconds("learner.ingest"));
         tracing::info!(
             version,

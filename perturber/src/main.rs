@@ -41,6 +41,12 @@ struct Args {
 /// Most buffer candidates kept across failed PushBuffer calls.
 const MAX_UNSENT_CANDIDATES: usize = 4096;
 
+/// A failure worth retrying the same request for.
+fn is_transient(code: tonic::Code) -> bool {
+    use tonic::Code::*;
+    matches!(code, Unavailable | DeadlineExceeded | Unknown | Cancelled | ResourceExhausted | Aborted)
+}
+
 fn main() -> std::process::ExitCode {
     tpsp_proto::telemetry::init("info", tpsp_proto::telemetry::LogTo::Stdout);
     let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
@@ -207,9 +213,10 @@ async fn run(args: Args) -> Result<()> {
                 let req = v1::PushBufferRequest { worker_id, candidates: candidates.clone(), stats: Some(stats) };
                 match c.push_buffer(req).await {
                     Ok(r) => core.lock().unwrap_or_else(|p| p.into_inner()).set_run_env_steps(r.get_ref().env_steps),
-                    Err(e) => {
-                        // Keep the newest MAX_UNSENT_CANDIDATES for the next push (the window's
-                        // stats are not resent: the next push carries the next window).
+                    // The coordinator was unreachable or busy: keep the newest
+                    // MAX_UNSENT_CANDIDATES for the next push (the window's stats are not resent;
+                    // after a deadline the push may have landed, so B can get a duplicate).
+                    Err(e) if is_transient(e.code()) => {
                         let drop = candidates.len().saturating_sub(MAX_UNSENT_CANDIDATES);
                         candidates.drain(..drop);
                         tracing::warn!(
@@ -217,6 +224,10 @@ async fn run(args: Args) -> Result<()> {
                             candidates.len()
                         );
                         unsent = candidates;
+                    }
+                    // Refused (e.g. INVALID_ARGUMENT): resending the same request would fail again.
+                    Err(e) => {
+                        tracing::warn!("push_buffer refused: {e}; {} buffer candidates dropped", candidates.len())
                     }
                 }
             }
@@ -304,5 +315,17 @@ fn checkpoint(core: &Mutex<PerturberCore>, run_dir: Option<&PathBuf>, n: u64) {
     });
     if let Err(e) = result {
         tracing::error!("G_φ checkpoint {n}: {e:#}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_transient_push_failures_keep_their_candidates() {
+        assert!(is_transient(tonic::Code::Unavailable) && is_transient(tonic::Code::DeadlineExceeded));
+        assert!(!is_transient(tonic::Code::InvalidArgument) && !is_transient(tonic::Code::Unauthenticated));
+        assert!(!is_transient(tonic::Code::NotFound));
     }
 }

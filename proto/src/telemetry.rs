@@ -20,10 +20,10 @@ use tracing_subscriber::{EnvFilter, filter};
 pub const PHASE_TARGET: &str = "tpsp::phase";
 
 /// Entered time and entry count per phase span name, shared with the layer that fills it.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct PhaseTimes {
     inner: Arc<Mutex<Vec<PhaseTotal>>>,
-    started: Option<Instant>,
+    started: Instant,
 }
 
 /// What one phase added up to.
@@ -36,7 +36,7 @@ pub struct PhaseTotal {
 
 impl PhaseTimes {
     fn new() -> PhaseTimes {
-        PhaseTimes { inner: Arc::default(), started: Some(Instant::now()) }
+        PhaseTimes { inner: Arc::default(), started: Instant::now() }
     }
 
     fn add(&self, name: &'static str, busy: Duration) {
@@ -62,7 +62,7 @@ impl PhaseTimes {
 
     /// Wall time since [`init`].
     pub fn wall(&self) -> Duration {
-        self.started.map_or(Duration::ZERO, |t| t.elapsed())
+        self.started.elapsed()
     }
 
     /// One line: each phase's share of the wall time, e.g. `actor.sim 41.2% · actor.inference 38.0%`.
@@ -96,6 +96,11 @@ impl<S: Subscriber + for<'a> LookupSpan<'a>> Layer<S> for PhaseLayer {
     }
 }
 
+/// The phase layer's filter: spans of [`PHASE_TARGET`] at any level.
+fn phase_filter() -> filter::Targets {
+    filter::Targets::new().with_target(PHASE_TARGET, tracing::Level::TRACE)
+}
+
 /// Where the formatted log goes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LogTo {
@@ -109,8 +114,11 @@ pub enum LogTo {
 /// `default_filter`), and the phase-time layer. Returns the phase totals' handle.
 pub fn init(default_filter: &str, to: LogTo) -> PhaseTimes {
     let env = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default_filter));
+    // The log does not see the phase spans (no span prefixes, no formatting work per span).
+    let env = env.add_directive(format!("{PHASE_TARGET}=off").parse().expect("a valid directive"));
     let times = PhaseTimes::new();
-    let phases = PhaseLayer(times.clone()).with_filter(filter::filter_fn(|m| m.target() == PHASE_TARGET));
+    // A target filter with a level hint: other callsites stay statically disabled as before.
+    let phases = PhaseLayer(times.clone()).with_filter(phase_filter());
     let registry = tracing_subscriber::registry().with(phases);
     match to {
         LogTo::Stdout => registry.with(tracing_subscriber::fmt::layer().with_ansi(false).with_filter(env)).init(),
@@ -128,7 +136,7 @@ mod tests {
     #[test]
     fn phase_spans_add_up_per_name() {
         let times = PhaseTimes::new();
-        let layer = PhaseLayer(times.clone()).with_filter(filter::filter_fn(|m| m.target() == PHASE_TARGET));
+        let layer = PhaseLayer(times.clone()).with_filter(phase_filter());
         let subscriber = tracing_subscriber::registry().with(layer);
         tracing::subscriber::with_default(subscriber, || {
             for _ in 0..3 {

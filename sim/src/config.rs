@@ -95,9 +95,10 @@ pub struct RewardConfig {
     pub goal: f32,
     /// Goal-progress shaping weight w (default 0, off): each step pays
     /// w · (d_{t−1} − d_t) / max(d_0, 10 m), with d the distance to the goal. It is the
-    /// difference of the potential −w·d/d_0 (Ng et al. 1999), so it sums to w · (d_0 − d_T)/d_0
-    /// over an episode whatever the path, and does not change which policies are optimal
-    /// (up to discounting).
+    /// difference of the potential −w·d/d_0, so it sums to w · (d_0 − d_T)/d_0 over an episode
+    /// whatever the path. The potential is not zeroed at the end (Ng et al. 1999 would), so it
+    /// is a dense progress bonus, not policy-invariant: it pays for ending closer to the goal,
+    /// by a collision too, and with w > |collision| a crash near the goal can pay off.
     pub goal_progress: f32,
 }
 

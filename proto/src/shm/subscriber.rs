@@ -181,13 +181,23 @@ impl ChunkSubscriber {
             let k = match self.actors.iter().position(|a| a.token == token) {
                 Some(k) => k,
                 None => {
-                    let service = open_trajectory_service(&self.node, &self.names, EventId::new(token), &self.cfg)?;
-                    let subscriber = service
-                        .subscriber_builder()
-                        .buffer_size(self.cfg.buffer_chunks.max(1))
-                        .create()
-                        .map_err(ice("create subscriber"))?;
-                    self.actors.push(ActorPort { token, subscriber, service });
+                    let opened = open_trajectory_service(&self.node, &self.names, EventId::new(token), &self.cfg)
+                        .and_then(|service| {
+                            let subscriber = service
+                                .subscriber_builder()
+                                .buffer_size(self.cfg.buffer_chunks.max(1))
+                                .create()
+                                .map_err(ice("create subscriber"))?;
+                            Ok(ActorPort { token, subscriber, service })
+                        });
+                    match opened {
+                        Ok(port) => self.actors.push(port),
+                        // E.g. the actor died between its hello and now: it will say hello again.
+                        Err(e) => {
+                            tracing::warn!(run_id = %self.run_id, token, "cannot subscribe to an actor yet: {e}");
+                            continue;
+                        }
+                    }
                     self.actors.len() - 1
                 }
             };
