@@ -298,7 +298,8 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let stop_sim = stop.clone();
     // Set once the scene queue closed while stopping; the chunk being filled is then dropped.
     let scenes_closed = std::cell::Cell::new(false);
-    let mut last_plan: Option<Planned> = None;
+    // Any plan seen, kept once: the stand-in episode for envs that reset after the queue closed.
+    let mut stand_in: Option<Planned> = None;
     let mut next = |e: usize, ids: &mut Vec<String>, ended: Option<&mut Vec<String>>| -> Planned {
         let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.scene_wait").entered();
         let got = if scenes_closed.get() { None } else { scene_rx.blocking_recv() };
@@ -309,14 +310,16 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                 if let Some(ended) = ended {
                     ended.push(old);
                 }
-                last_plan = Some(s.clone());
+                if stand_in.is_none() {
+                    stand_in = Some(s.clone());
+                }
                 s
             }
             // The control thread has stopped because the run is over: the env gets a stand-in
-            // episode (the last plan again) until the chunk ends, and the chunk is dropped.
-            None if stop_sim.load(Ordering::SeqCst) && last_plan.is_some() => {
+            // episode until the chunk ends, and the chunk is dropped.
+            None if stop_sim.load(Ordering::SeqCst) && stand_in.is_some() => {
                 scenes_closed.set(true);
-                last_plan.clone().expect("checked above")
+                stand_in.clone().expect("checked above")
             }
             None => {
                 tracing::error!("the scene queue closed: the control thread has stopped");
