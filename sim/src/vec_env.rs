@@ -46,8 +46,12 @@ pub struct FinishedEpisode {
     pub metrics: Option<crate::metrics::EpisodeMetrics>,
 }
 
-/// One env's share of a step: (((slot, obs), (rewards, dones)), actions).
-type StepItem<'a> = (((&'a mut Slot, &'a mut [f32]), (&'a mut [f32], &'a mut [u8])), &'a [u16]);
+/// A run of consecutive envs: ((((slots, obs), (rewards, dones)), actions), ended flags).
+type ChunkItem<'a> = ((((&'a mut [Slot], &'a mut [f32]), (&'a mut [f32], &'a mut [u8])), &'a [u16]), &'a mut [u8]);
+
+/// Runs of consecutive envs per thread in a parallel step (for balance; each run steps its
+/// envs in order, touching the next one's data ahead).
+const RUNS_PER_THREAD: usize = 8;
 
 /// One env slot: the world, scratch and per-episode bookkeeping.
 #[derive(Debug)]
@@ -124,6 +128,19 @@ impl Slot {
         self.ended = false;
         self.active = true;
         self.arm_threat(s.track_threat);
+    }
+
+    /// Load what stepping this env reads first, and its observation rows (`obs`), so that the
+    /// misses overlap with the previous env's work (see [`World::touch_next_step`]).
+    fn touch(&self, obs: &[f32]) -> u32 {
+        if !self.active {
+            return 0;
+        }
+        let mut acc = self.world.touch_next_step() ^ self.scratch.touch(self.world.num_agents());
+        for i in (0..obs.len()).step_by(16) {
+            acc = acc.wrapping_add(obs[i].to_bits());
+        }
+        acc
     }
 
     fn step_and_observe(
@@ -206,6 +223,10 @@ pub struct VecEnv {
     /// state (the value bootstrap at a time-limit end; `obs` already holds the next episode's
     /// first observation). Stale elsewhere.
     pub final_obs: Vec<f32>,
+    /// `[E]`: the env's episode ended at the last step (set by the parallel step).
+    ended: Vec<u8>,
+    /// `[E]`: the next episode of each ended env, from the hook, until it is started.
+    pending: Vec<Option<EpisodeStart>>,
 }
 
 /// A VecEnv construction error.
@@ -259,6 +280,8 @@ impl VecEnv {
             truncated: vec![0; num_envs],
             finished: Vec::with_capacity(num_envs),
             final_obs: vec![0.0; n * d],
+            ended: vec![0; num_envs],
+            pending: (0..num_envs).map(|_| None).collect(),
         };
         for (slot, obs) in v.slots.iter_mut().zip(v.obs.chunks_mut(agents_per_env * d)) {
             slot.observe(obs, &cfg);
@@ -385,39 +408,48 @@ impl VecEnv {
         let d = self.cfg.obs.dim();
         assert_eq!(actions.len(), self.slots.len() * a, "actions must be [num_envs][agents_per_env]");
         let cfg = self.cfg;
-        let work = |(((slot, obs), (rewards, dones)), act): StepItem<'_>| {
-            slot.step_and_observe(act, obs, rewards, dones, &cfg);
+        // Each task steps a run of consecutive envs, touching the next env's data while it steps
+        // one (see `Slot::touch`), and flags the envs whose episode ended.
+        let threads = if self.parallel { rayon::current_num_threads().max(1) } else { 1 };
+        let run = self.slots.len().div_ceil(threads * RUNS_PER_THREAD).max(4);
+        let chunk = |((((slots, obs), (rewards, dones)), act), ended): ChunkItem<'_>| {
+            for i in 0..slots.len() {
+                if let Some(next) = slots.get(i + 1) {
+                    std::hint::black_box(next.touch(&obs[(i + 1) * a * d..(i + 2) * a * d]));
+                }
+                let slot = &mut slots[i];
+                let (o, r) = (&mut obs[i * a * d..(i + 1) * a * d], &mut rewards[i * a..(i + 1) * a]);
+                slot.step_and_observe(&act[i * a..(i + 1) * a], o, r, &mut dones[i * a..(i + 1) * a], &cfg);
+                ended[i] = (slot.ended && slot.active) as u8;
+            }
         };
         let slots = &mut self.slots;
-        let (obs, rewards, dones) = (&mut self.obs, &mut self.rewards, &mut self.agent_dones);
+        let (obs, rewards, dones, ended) = (&mut self.obs, &mut self.rewards, &mut self.agent_dones, &mut self.ended);
         let mut par = || {
             slots
-                .par_iter_mut()
-                .zip(obs.par_chunks_mut(a * d))
-                .zip(rewards.par_chunks_mut(a).zip(dones.par_chunks_mut(a)))
-                .zip(actions.par_chunks(a))
-                .with_min_len(4)
-                .for_each(work)
+                .par_chunks_mut(run)
+                .zip(obs.par_chunks_mut(run * a * d))
+                .zip(rewards.par_chunks_mut(run * a).zip(dones.par_chunks_mut(run * a)))
+                .zip(actions.par_chunks(run * a))
+                .zip(ended.par_chunks_mut(run))
+                .for_each(chunk)
         };
         match (&self.pool, self.parallel) {
             (Some(pool), _) => pool.install(par),
             (None, true) => par(),
-            (None, false) => slots
-                .iter_mut()
-                .zip(obs.chunks_mut(a * d))
-                .zip(rewards.chunks_mut(a).zip(dones.chunks_mut(a)))
-                .zip(actions.chunks(a))
-                .for_each(work),
+            (None, false) => chunk(((((slots, obs), (rewards, dones)), actions), ended)),
         }
-        // Episode ends and resets, in env order (deterministic whatever the thread count).
+        // Episode ends, in env order (deterministic whatever the thread count); the hook is
+        // asked for each next episode in that order too.
         self.finished.clear();
+        self.terminated.fill(0);
+        self.truncated.fill(0);
+        let mut starts = 0;
         for e in 0..self.slots.len() {
-            let slot = &mut self.slots[e];
-            self.terminated[e] = 0;
-            self.truncated[e] = 0;
-            if !slot.ended || !slot.active {
+            if self.ended[e] == 0 {
                 continue;
             }
+            let slot = &mut self.slots[e];
             if slot.tracking_threat {
                 std::mem::swap(&mut slot.threat, &mut slot.last_threat);
                 slot.threat.clear();
@@ -449,14 +481,42 @@ impl VecEnv {
             }
             match hook(e) {
                 Some(next) => {
-                    slot.start(&next);
-                    slot.observe(&mut self.obs[e * a * d..(e + 1) * a * d], &cfg);
+                    self.pending[e] = Some(next);
+                    starts += 1;
                 }
                 None => {
                     slot.active = false;
                     slot.tracking_threat = false;
                 }
             }
+        }
+        // Start the new episodes (a reset and a first observation each), in parallel when
+        // there are several.
+        if starts == 0 {
+            return;
+        }
+        let start = |((slot, obs), next): ((&mut Slot, &mut [f32]), &mut Option<EpisodeStart>)| {
+            if let Some(next) = next.take() {
+                slot.start(&next);
+                slot.observe(obs, &cfg);
+            }
+        };
+        let (slots, obs, pending) = (&mut self.slots, &mut self.obs, &mut self.pending);
+        if self.parallel && starts > 1 {
+            let mut par = || {
+                slots
+                    .par_iter_mut()
+                    .zip(obs.par_chunks_mut(a * d))
+                    .zip(pending.par_iter_mut())
+                    .with_min_len(8)
+                    .for_each(start)
+            };
+            match &self.pool {
+                Some(pool) => pool.install(par),
+                None => par(),
+            }
+        } else {
+            slots.iter_mut().zip(obs.chunks_mut(a * d)).zip(pending.iter_mut()).for_each(start);
         }
     }
 }

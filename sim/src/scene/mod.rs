@@ -106,8 +106,10 @@ pub struct ObjectLogs {
     pub is_expert: Vec<bool>,
     /// Index of the object in the file's `objects` array.
     pub raw_idx: Vec<u32>,
-    /// The same log as array-of-structs, one cache-friendly frame per (object, step), for the
-    /// replay hot path.
+    /// The same log as array-of-structs for the replay hot path, step-major: the frames of
+    /// every object at one step are adjacent (`[step * num_objects + obj]`, see
+    /// [`ObjectLogs::frame`]), so a world step reads a few consecutive cache lines and the next
+    /// step the ones after them.
     pub frames: Vec<LogFrame>,
 }
 
@@ -126,6 +128,32 @@ impl ObjectLogs {
     #[inline]
     pub fn at(obj: usize, step: usize) -> usize {
         obj * LOG_STEPS + step
+    }
+
+    /// Frame of object `obj` at log step `step`.
+    #[inline]
+    pub fn frame(&self, obj: usize, step: usize) -> &LogFrame {
+        &self.frames[step * self.num_objects + obj]
+    }
+
+    /// Build `frames` from the per-step columns.
+    pub fn build_frames(&mut self) {
+        let n = self.num_objects;
+        self.frames.clear();
+        self.frames.reserve(n * LOG_STEPS);
+        for t in 0..LOG_STEPS {
+            for j in 0..n {
+                let i = Self::at(j, t);
+                self.frames.push(LogFrame {
+                    x: self.x[i],
+                    y: self.y[i],
+                    heading: self.heading[i],
+                    vx: self.vx[i],
+                    vy: self.vy[i],
+                    valid: self.valid[i],
+                });
+            }
+        }
     }
     /// First and last valid log step of an object, if any.
     pub fn valid_span(&self, obj: usize) -> Option<(usize, usize)> {
@@ -206,14 +234,6 @@ impl Scene {
                 logs.vx.push(o.velocity[s][0] as f32);
                 logs.vy.push(o.velocity[s][1] as f32);
                 logs.valid.push(o.valid[s]);
-                logs.frames.push(LogFrame {
-                    x: cx(o.position[s].x),
-                    y: cy(o.position[s].y),
-                    heading: crate::math::wrap_angle(o.heading[s] as f32),
-                    vx: o.velocity[s][0] as f32,
-                    vy: o.velocity[s][1] as f32,
-                    valid: o.valid[s],
-                });
             }
             logs.length.push(o.length as f32);
             logs.width.push(o.width as f32);
@@ -226,6 +246,7 @@ impl Scene {
             logs.raw_idx.push(raw_idx as u32);
             logs.num_objects += 1;
         }
+        logs.build_frames();
         let sdc_idx = match (src.sdc_track_index, sdc_idx) {
             (Some(_), Some(i)) => i,
             (Some(i), None) => {

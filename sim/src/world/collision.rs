@@ -46,20 +46,33 @@ pub fn outside_drivable(map: &RoadMap, p: [f32; 2]) -> bool {
     // are at most MAX_SEGMENT_LEN_M long, so a search square of half side r is exact once the
     // best distance is within r − MAX_SEGMENT_LEN_M / 2.
     let mut best: Option<(f32, [f32; 2])> = None;
+    let ends = &map.lane_grid_ends;
+    // Each square scans only the cells the last one did not.
+    let mut done: Option<(usize, usize, usize, usize)> = None;
     for r in LANE_SEARCH_RADII_M {
         let (x0, y0, x1, y1) = g.cell_range(&[p[0] - r, p[1] - r, p[0] + r, p[1] + r]);
         for cy in y0..=y1 {
             // Cells x0..=x1 of a row are contiguous in the compressed-row layout.
             let row = cy * g.nx;
-            let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
-            for &[ax, ay, bx, by] in &map.lane_grid_ends[lo..hi] {
-                let q = closest_point_on_segment(p, [ax, ay], [bx, by]);
-                let d2 = (q[0] - p[0]) * (q[0] - p[0]) + (q[1] - p[1]) * (q[1] - p[1]);
-                if best.is_none_or(|(bd2, _)| d2 < bd2) {
-                    best = Some((d2, q));
+            let cells = |a: usize, b: usize| (g.start[row + a] as usize, g.start[row + b + 1] as usize);
+            match done {
+                Some((dx0, dy0, dx1, dy1)) if (dy0..=dy1).contains(&cy) => {
+                    if x0 < dx0 {
+                        let (lo, hi) = cells(x0, dx0 - 1);
+                        nearest_on(&ends[lo..hi], p, &mut best);
+                    }
+                    if dx1 < x1 {
+                        let (lo, hi) = cells(dx1 + 1, x1);
+                        nearest_on(&ends[lo..hi], p, &mut best);
+                    }
+                }
+                _ => {
+                    let (lo, hi) = cells(x0, x1);
+                    nearest_on(&ends[lo..hi], p, &mut best);
                 }
             }
         }
+        done = Some((x0, y0, x1, y1));
         let reach = r - 0.5 * crate::map::MAX_SEGMENT_LEN_M;
         if best.is_some_and(|(d2, _)| d2 <= reach * reach) {
             break;
@@ -86,6 +99,18 @@ pub fn outside_drivable(map: &RoadMap, p: [f32; 2]) -> bool {
         }
     }
     false
+}
+
+/// Fold the lane segments `ends` into the nearest point to `p` so far (first minimum wins).
+#[inline]
+fn nearest_on(ends: &[[f32; 4]], p: [f32; 2], best: &mut Option<(f32, [f32; 2])>) {
+    for &[ax, ay, bx, by] in ends {
+        let q = closest_point_on_segment(p, [ax, ay], [bx, by]);
+        let d2 = (q[0] - p[0]) * (q[0] - p[0]) + (q[1] - p[1]) * (q[1] - p[1]);
+        if best.is_none_or(|(bd2, _)| d2 < bd2) {
+            *best = Some((d2, q));
+        }
+    }
 }
 
 #[inline]

@@ -298,6 +298,48 @@ impl World {
         }
     }
 
+    /// Load (and so bring into cache) what the next [`World::step`] reads first: the log frames
+    /// of the replayed objects, the state columns, the object attributes and the ego's road-edge
+    /// cells. Stepping many worlds one after another misses cache on each world's first touch of
+    /// its (scene's) data; touching the next world's data while this one steps overlaps those
+    /// misses with work. Returns a value to pass to `std::hint::black_box` so the loads stay.
+    pub fn touch_next_step(&self) -> u32 {
+        let o = &self.scene.objects;
+        let n = o.num_objects;
+        let k = self.step_idx + 1;
+        let mut acc = 0u32;
+        for j in 0..n {
+            if self.agent_of[j] == NOT_AGENT {
+                let tau = super::replay::warped_log_step(k, self.clock_dv[j], self.clock_shift_steps[j]);
+                let i0 = (tau.max(0.0) as usize).min(crate::scene::LOG_STEPS - 1);
+                acc = acc.wrapping_add(o.frame(j, i0).valid as u32);
+            }
+        }
+        // One load per 64-byte line of each per-object column (16 f32 per line).
+        for j in (0..n).step_by(16) {
+            for v in [&self.x, &self.y, &self.heading, &self.vx, &self.vy, &self.speed, &o.length, &o.width] {
+                acc = acc.wrapping_add(v[j].to_bits());
+            }
+            acc = acc.wrapping_add(o.goal_x[j].to_bits() ^ o.goal_y[j].to_bits());
+        }
+        for j in (0..n).step_by(64) {
+            acc = acc.wrapping_add(self.present[j] as u32 + o.kind[j] as u32 + self.ego_ignore[j] as u32);
+        }
+        let map = &self.scene.map;
+        if let Some(&ego) = self.agents.first() {
+            let (x, y) = (self.x[ego as usize], self.y[ego as usize]);
+            let g = &map.edge_grid;
+            let (x0, y0, _, _) = g.cell_range(&[x, y, x, y]);
+            let c = y0 * g.nx + x0;
+            let lo = g.start[c] as usize;
+            acc = acc.wrapping_add(lo as u32);
+            if let Some(&e) = g.items.get(lo) {
+                acc = acc.wrapping_add(map.edges[e as usize].0[0].to_bits());
+            }
+        }
+        acc
+    }
+
     /// Has the episode ended (the ego is done in `sdc` mode, every agent in `all_vehicles`
     /// mode, or time is up)?
     pub fn is_over(&self) -> bool {

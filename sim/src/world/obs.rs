@@ -2,8 +2,15 @@
 //!
 //! x points along the agent's heading; positions are divided by the 50 m radius. Partner slots
 //! hold the P nearest present objects within 50 m, road slots the R nearest road segments by
-//! centre distance (found through the map's segment grid). Slots hold the nearest set in a
-//! deterministic but unspecified order (the policy max-pools over them); the rest are zero.
+//! centre distance (found through the map's segment grid), ties broken by index. Partner slots
+//! are in an unspecified but deterministic order, road slots in the map's grid order (the
+//! policy max-pools over them); the rest are zero.
+//!
+//! Road segments come from a per-agent cache (see [`ROAD_CACHE_MARGIN_M`]) that holds every
+//! segment that can be among the R nearest while the agent stays within the margin of where it
+//! was built, so the observation is the same as without it, bit for bit. The R-th nearest
+//! distance moves by at most the distance travelled, so each step first brackets it around the
+//! last step's and sorts only the few candidates inside the bracket.
 
 use super::env::World;
 use crate::config::ObsLayout;
@@ -15,9 +22,10 @@ pub const SPEED_NORM: f32 = 30.0;
 pub const LENGTH_NORM: f32 = 10.0;
 pub const WIDTH_NORM: f32 = 5.0;
 
-/// Road candidates are cached for a disc this much wider than the observation radius and
-/// refreshed once the agent has moved half of it; any segment within 50 m of the agent is then
-/// within the cached disc, so the cache changes nothing in the result.
+/// Road candidates are cached around a reference point and refreshed once the agent is this
+/// far from it. The cache holds every segment within d_R + 2·margin of the reference, where d_R
+/// is the R-th nearest distance there (at most 50 m + margin): any segment that can be among
+/// the R nearest within 50 m of a point within the margin is then in the cache.
 pub const ROAD_CACHE_MARGIN_M: f32 = 10.0;
 
 /// A cached road segment: everything the observation needs, in one 24-byte record, so the
@@ -29,7 +37,22 @@ struct CachedSegment {
     cos: f32,
     sin: f32,
     half_len: f32,
-    kind: u32,
+    /// Segment index in the map (low [`KIND_SHIFT`] bits, the tie-break) and road type above.
+    id_kind: u32,
+}
+
+const KIND_SHIFT: u32 = 29;
+const ID_MASK: u32 = (1 << KIND_SHIFT) - 1;
+
+impl CachedSegment {
+    #[inline]
+    fn id(&self) -> u32 {
+        self.id_kind & ID_MASK
+    }
+    #[inline]
+    fn kind(&self) -> usize {
+        (self.id_kind >> KIND_SHIFT) as usize
+    }
 }
 
 /// Cached road-segment candidates of one agent.
@@ -37,11 +60,16 @@ struct CachedSegment {
 struct RoadCache {
     ref_xy: [f32; 2],
     valid: bool,
-    /// Centres, scanned every step (structure-of-arrays for a tight loop).
-    cx: Vec<f32>,
-    cy: Vec<f32>,
-    /// The rest, read only for the selected segments.
+    /// The R the cache was built for.
+    num_roads: usize,
+    /// Scanned every step, in grid order. One array of records rather than separate centre
+    /// columns: the cache of every env is read each step and they do not all fit in L2, so
+    /// fewer bytes per env beats a tighter scan loop.
     segs: Vec<CachedSegment>,
+    /// Where the agent was at its last observation and the R-th nearest distance then (NaN
+    /// when it had at most R segments within 50 m): the start of this step's bracket.
+    last_xy: [f32; 2],
+    last_cut: f32,
 }
 
 /// Reused buffers of one env slot: candidate keys and per-agent road caches. Call
@@ -77,15 +105,27 @@ impl ObsScratch {
     }
 
     fn reserve_cache(c: &mut RoadCache, n: usize) {
+        c.last_cut = f32::NAN;
         c.segs.reserve(n.saturating_sub(c.segs.len()));
-        c.cx.reserve(n.saturating_sub(c.cx.len()));
-        c.cy.reserve(n.saturating_sub(c.cy.len()));
+    }
+
+    /// Load the road caches of the first `agents` agents (see [`World::touch_next_step`]).
+    pub fn touch(&self, agents: usize) -> u32 {
+        let mut acc = 0u32;
+        for c in self.roads.iter().take(agents) {
+            // 24-byte records: a load every 64 bytes touches every line.
+            for i in (0..c.segs.len()).step_by(2) {
+                acc = acc.wrapping_add(c.segs[i].id_kind);
+            }
+        }
+        acc
     }
 
     /// Forget cached road candidates (a new episode or scene).
     pub fn invalidate(&mut self) {
         for c in &mut self.roads {
             c.valid = false;
+            c.last_cut = f32::NAN;
         }
     }
 }
@@ -108,15 +148,74 @@ fn select_nearest(keys: &mut [u64], n: usize) -> usize {
     }
 }
 
-fn refresh_road_cache(c: &mut RoadCache, map: &crate::map::RoadMap, px: f32, py: f32) {
-    let rr = ObsLayout::RADIUS_M + ROAD_CACHE_MARGIN_M;
-    let r2 = rr * rr;
+/// Candidates whose keys are selected on the stack; larger sets use the env's buffer.
+const STACK_KEYS: usize = 512;
+/// Most candidates inside a step's bracket (more: a full selection instead).
+const BAND: usize = 128;
+/// Most road slots the bracket serves (more: a full selection every step).
+const SURE: usize = 256;
+
+/// Gather the road segments around (px, py) for `num_roads` slots (see [`ROAD_CACHE_MARGIN_M`]).
+///
+/// When the agent's last R-th nearest distance is known, the gathering starts from a disc just
+/// wide enough for it and widens to the full 60 m only if that disc turns out too small.
+fn refresh_road_cache(
+    c: &mut RoadCache,
+    map: &crate::map::RoadMap,
+    px: f32,
+    py: f32,
+    num_roads: usize,
+    spill: &mut Vec<u64>,
+) {
+    // 2^29 segments is far beyond any map (a JSON file of tens of GB); the tie-break index
+    // would wrap past it.
+    assert!(map.segments.len() <= ID_MASK as usize, "{} road segments: too many", map.segments.len());
+    let margin = ROAD_CACHE_MARGIN_M;
+    let full = ObsLayout::RADIUS_M + margin;
+    // The cut moves by at most the distance travelled since it was measured; 5 m covers the
+    // travel of any step.
+    let guess =
+        if c.last_cut.is_finite() && num_roads > 0 { (c.last_cut + 2.0 * margin + 5.0).min(full) } else { full };
+    for radius in [guess, full] {
+        gather_segments(c, map, px, py, radius);
+        // Keep only what can be selected within the margin: d_R + 2·margin of here.
+        let keep = if num_roads > 0 && c.segs.len() >= num_roads {
+            let mut stack = [0u64; STACK_KEYS];
+            let keys = key_buffer(&mut stack, spill, c.segs.len());
+            for (k, cs) in keys.iter_mut().zip(&c.segs) {
+                let (dx, dy) = (cs.cx - px, cs.cy - py);
+                *k = key(dx * dx + dy * dy, cs.id());
+            }
+            let (_, &mut cut, _) = keys.select_nth_unstable(num_roads - 1);
+            f32::from_bits((cut >> 32) as u32).sqrt() + 2.0 * margin
+        } else {
+            f32::INFINITY
+        };
+        if keep > radius && radius < full {
+            // Too narrow: segments beyond it could be needed.
+            continue;
+        }
+        if keep < radius {
+            let k2 = keep * keep;
+            c.segs.retain(|cs| {
+                let (dx, dy) = (cs.cx - px, cs.cy - py);
+                dx * dx + dy * dy <= k2
+            });
+        }
+        break;
+    }
+    c.ref_xy = [px, py];
+    c.num_roads = num_roads;
+    c.valid = true;
+}
+
+/// Every road segment whose centre lies within `radius` of (px, py), in grid order.
+fn gather_segments(c: &mut RoadCache, map: &crate::map::RoadMap, px: f32, py: f32, radius: f32) {
+    let r2 = radius * radius;
     let g = &map.segment_grid;
     let seg = &map.segments;
-    let (x0, y0, x1, y1) = g.cell_range(&[px - rr, py - rr, px + rr, py + rr]);
+    let (x0, y0, x1, y1) = g.cell_range(&[px - radius, py - radius, px + radius, py + radius]);
     c.segs.clear();
-    c.cx.clear();
-    c.cy.clear();
     for cy in y0..=y1 {
         let row = cy * g.nx;
         let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
@@ -124,22 +223,61 @@ fn refresh_road_cache(c: &mut RoadCache, map: &crate::map::RoadMap, px: f32, py:
         for (&si, &[sx, sy]) in g.items[lo..hi].iter().zip(&map.segment_grid_xy[lo..hi]) {
             let (dx, dy) = (sx - px, sy - py);
             if dx * dx + dy * dy <= r2 {
-                let si = si as usize;
-                c.cx.push(sx);
-                c.cy.push(sy);
+                let i = si as usize;
                 c.segs.push(CachedSegment {
                     cx: sx,
                     cy: sy,
-                    cos: seg.cos[si],
-                    sin: seg.sin[si],
-                    half_len: seg.half_len[si],
-                    kind: seg.kind[si] as u32,
+                    cos: seg.cos[i],
+                    sin: seg.sin[i],
+                    half_len: seg.half_len[i],
+                    id_kind: (si & ID_MASK) | ((seg.kind[i] as u32) << KIND_SHIFT),
                 });
             }
         }
     }
-    c.ref_xy = [px, py];
-    c.valid = true;
+}
+
+/// The first `n` of a stack buffer, or of `spill` (grown to fit) when it is too short.
+#[inline]
+fn key_buffer<'a>(stack: &'a mut [u64; STACK_KEYS], spill: &'a mut Vec<u64>, n: usize) -> &'a mut [u64] {
+    if n <= STACK_KEYS {
+        &mut stack[..n]
+    } else {
+        if spill.len() < n {
+            spill.resize(n, 0);
+        }
+        &mut spill[..n]
+    }
+}
+
+/// An agent's position and heading (cos, sin), for moving things into its frame.
+struct EgoFrame {
+    px: f32,
+    py: f32,
+    cos: f32,
+    sin: f32,
+}
+
+const _: () = assert!(6 + RoadType::COUNT == ObsLayout::ROAD_DIM, "road slot: 6 features, then the one-hot type");
+
+/// One road slot: relative position, half length, half width, direction, one-hot type.
+#[inline(always)]
+fn write_road_slot(slot: &mut [f32], cs: &CachedSegment, f: &EgoFrame) {
+    const INV_SEG: f32 = 1.0 / crate::map::MAX_SEGMENT_LEN_M;
+    let inv_r = 1.0 / ObsLayout::RADIUS_M;
+    let slot: &mut [f32; ObsLayout::ROAD_DIM] = slot.try_into().expect("a road slot is ROAD_DIM floats");
+    let (dx, dy) = (cs.cx - f.px, cs.cy - f.py);
+    // Position and segment direction in the ego frame.
+    let (rx, ry) = (dx * f.cos + dy * f.sin, -dx * f.sin + dy * f.cos);
+    let (c, sg) = (cs.cos * f.cos + cs.sin * f.sin, -cs.cos * f.sin + cs.sin * f.cos);
+    *slot = [0.0; ObsLayout::ROAD_DIM];
+    slot[0] = rx * inv_r;
+    slot[1] = ry * inv_r;
+    slot[2] = cs.half_len * INV_SEG;
+    slot[3] = crate::map::EDGE_HALF_WIDTH_M * INV_SEG;
+    slot[4] = c;
+    slot[5] = sg;
+    slot[6 + cs.kind()] = 1.0;
 }
 
 /// Write agent `a`'s observation into `out` (`layout.dim()` floats).
@@ -158,7 +296,6 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
     const INV_SPEED: f32 = 1.0 / SPEED_NORM;
     const INV_LENGTH: f32 = 1.0 / LENGTH_NORM;
     const INV_WIDTH: f32 = 1.0 / WIDTH_NORM;
-    const INV_SEG: f32 = 1.0 / crate::map::MAX_SEGMENT_LEN_M;
     out[0] = w.speed[j] * INV_SPEED;
     out[1] = o.length[j] * INV_LENGTH;
     out[2] = o.width[j] * INV_WIDTH;
@@ -212,43 +349,109 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
         scratch.invalidate();
     }
     scratch.reserve_agents(a + 1);
+    let rn = layout.num_roads;
+    if rn == 0 {
+        return;
+    }
     let cache = &mut scratch.roads[a];
     let (ddx, ddy) = (px - cache.ref_xy[0], py - cache.ref_xy[1]);
-    if !cache.valid || ddx * ddx + ddy * ddy > ROAD_CACHE_MARGIN_M * ROAD_CACHE_MARGIN_M {
-        refresh_road_cache(cache, map, px, py);
+    if !cache.valid || cache.num_roads != rn || ddx * ddx + ddy * ddy > ROAD_CACHE_MARGIN_M * ROAD_CACHE_MARGIN_M {
+        refresh_road_cache(cache, map, px, py, rn, &mut scratch.keys);
     }
-    let keys = &mut scratch.keys;
-    // Branch-free compaction into a buffer at least as long as the cache.
-    if keys.len() < cache.cx.len() {
-        keys.resize(cache.cx.len(), 0);
-    }
-    let mut m = 0;
-    for (ci, (&sx, &sy)) in cache.cx.iter().zip(&cache.cy).enumerate() {
-        let (dx, dy) = (sx - px, sy - py);
+    let segs = &cache.segs;
+    // The R nearest within 50 m by key (everything within 50 m when there are at most R).
+    // First try the bracket around the last step's R-th nearest distance: what lies below it
+    // is surely in, and only what lies inside it needs sorting.
+    let bracket = cache.last_cut.is_finite() && rn <= SURE;
+    let (lo2, hi2) = if bracket {
+        let moved = (px - cache.last_xy[0]).hypot(py - cache.last_xy[1]);
+        let lo = (cache.last_cut - moved - 0.01).max(0.0);
+        let hi = cache.last_cut + moved + 0.01;
+        (lo * lo, (hi * hi).min(r2))
+    } else {
+        (-1.0, -1.0)
+    };
+    let (mut within, mut ns, mut nb) = (0usize, 0usize, 0usize);
+    // Cache positions of the sure ones, and keys and positions of those inside the bracket, in
+    // cache order (branch-free appends; the last entry absorbs any overflow).
+    let mut sure = [0u32; SURE];
+    let mut band_key = [0u64; BAND];
+    let mut band_pos = [0u32; BAND];
+    for (i, cs) in segs.iter().enumerate() {
+        let (dx, dy) = (cs.cx - px, cs.cy - py);
         let d2 = dx * dx + dy * dy;
-        keys[m] = key(d2, ci as u32);
-        m += (d2 <= r2) as usize;
+        within += (d2 <= r2) as usize;
+        sure[ns.min(SURE - 1)] = i as u32;
+        ns += (d2 < lo2) as usize;
+        let b = nb.min(BAND - 1);
+        band_key[b] = key(d2, cs.id());
+        band_pos[b] = i as u32;
+        nb += (d2 >= lo2 && d2 <= hi2) as usize;
     }
-    let keys = &mut keys[..m];
-    let nr = select_nearest(keys, layout.num_roads);
     let base = layout.road_offset();
     let rd = ObsLayout::ROAD_DIM;
-    for (s, &k) in keys[..nr].iter().enumerate() {
-        let cs = &cache.segs[(k & 0xFFFF_FFFF) as usize];
-        let slot = &mut out[base + s * rd..base + (s + 1) * rd];
-        let (rx, ry) = to_ego(cs.cx - px, cs.cy - py);
-        // Segment direction in the ego frame.
-        let (c, sg) = (cs.cos * cs_h + cs.sin * sn, -cs.cos * sn + cs.sin * cs_h);
-        slot[0] = rx * inv_r;
-        slot[1] = ry * inv_r;
-        slot[2] = cs.half_len * INV_SEG;
-        slot[3] = crate::map::EDGE_HALF_WIDTH_M * INV_SEG;
-        slot[4] = c;
-        slot[5] = sg;
-        slot[6..6 + RoadType::COUNT].fill(0.0);
-        slot[6 + cs.kind as usize] = 1.0;
-    }
-    out[base + nr * rd..base + layout.num_roads * rd].fill(0.0);
+    let mut s = 0;
+    let frame = EgoFrame { px, py, cos: cs_h, sin: sn };
+    let mut emit = |cs: &CachedSegment, out: &mut [f32]| {
+        write_road_slot(&mut out[base + s * rd..base + (s + 1) * rd], cs, &frame);
+        s += 1;
+    };
+    let cut = if within > rn && bracket && nb < BAND && ns < rn && ns + nb >= rn {
+        // The cut lies in the bracket. Emit the sure ones and the bracket's winners, merged
+        // back into cache order.
+        let mut sorted = [0u64; BAND];
+        sorted[..nb].copy_from_slice(&band_key[..nb]);
+        sorted[..nb].sort_unstable();
+        let cut = sorted[rn - ns - 1];
+        let (mut i, mut k) = (0, 0);
+        loop {
+            while k < nb && band_key[k] > cut {
+                k += 1;
+            }
+            let next_sure = if i < ns { sure[i] } else { u32::MAX };
+            let next_band = if k < nb { band_pos[k] } else { u32::MAX };
+            if next_sure == u32::MAX && next_band == u32::MAX {
+                break;
+            }
+            if next_sure < next_band {
+                emit(&segs[next_sure as usize], out);
+                i += 1;
+            } else {
+                emit(&segs[next_band as usize], out);
+                k += 1;
+            }
+        }
+        Some(cut)
+    } else {
+        let cut = if within <= rn {
+            key(r2, u32::MAX)
+        } else {
+            // No usable bracket: select among every candidate within 50 m.
+            let mut stack = [0u64; STACK_KEYS];
+            let keys = key_buffer(&mut stack, &mut scratch.keys, segs.len());
+            let mut m = 0;
+            for cs in segs {
+                let (dx, dy) = (cs.cx - px, cs.cy - py);
+                let d2 = dx * dx + dy * dy;
+                keys[m] = key(d2, cs.id());
+                m += (d2 <= r2) as usize;
+            }
+            let (_, &mut cut, _) = keys[..m].select_nth_unstable(rn - 1);
+            cut
+        };
+        for cs in segs {
+            let (dx, dy) = (cs.cx - px, cs.cy - py);
+            let d2 = dx * dx + dy * dy;
+            if d2 <= r2 && key(d2, cs.id()) <= cut {
+                emit(cs, out);
+            }
+        }
+        (within > rn).then_some(cut)
+    };
+    cache.last_xy = [px, py];
+    cache.last_cut = cut.map_or(f32::NAN, |c| f32::from_bits((c >> 32) as u32).sqrt());
+    debug_assert!(s <= rn);
+    out[base + s * rd..base + rn * rd].fill(0.0);
 }
 
 #[cfg(test)]
@@ -276,6 +479,66 @@ mod tests {
                 w.step(&[rng.below(91) as u16]);
             }
         }
+    }
+
+    /// Road slots hold exactly the R nearest segments within 50 m by (distance, index), found by
+    /// brute force over the whole map, along random rollouts on generated scenes of every
+    /// family (where more than R lie within 50 m, so the bracket and the full selection both
+    /// run) and the real ones.
+    #[test]
+    fn road_slots_are_the_nearest_segments() {
+        let layout = ObsLayout::DEFAULT;
+        let mut inits = sample_inits();
+        let source = crate::source::SceneSource::parse("gen:*@0..4").unwrap();
+        for k in 0..source.len() {
+            inits.push(apply(&source.get(k).unwrap(), &Perturbation::ZERO).unwrap());
+        }
+        let rd = ObsLayout::ROAD_DIM;
+        let (mut full, mut steps) = (0, 0);
+        for init in inits {
+            let mut w = World::new(SimConfig::default(), &init);
+            let mut scratch = ObsScratch::default();
+            let mut out = vec![0.0; layout.dim()];
+            let mut rng = Rng::new(9);
+            while !w.is_over() {
+                write_obs(&w, 0, &layout, &mut out, &mut scratch);
+                let j = w.agents[0] as usize;
+                let (px, py) = (w.x[j], w.y[j]);
+                let seg = &w.scene.map.segments;
+                let r2 = ObsLayout::RADIUS_M * ObsLayout::RADIUS_M;
+                let mut keys: Vec<u64> = (0..seg.len())
+                    .filter_map(|i| {
+                        let (dx, dy) = (seg.cx[i] - px, seg.cy[i] - py);
+                        let d2 = dx * dx + dy * dy;
+                        (d2 <= r2).then(|| key(d2, i as u32))
+                    })
+                    .collect();
+                keys.sort_unstable();
+                keys.truncate(layout.num_roads);
+                full += (keys.len() == layout.num_roads) as usize;
+                steps += 1;
+                // The slots' (relative x, relative y) bits, as a set, against the brute force's.
+                let (sn, cs) = w.heading[j].sin_cos();
+                let mut want: Vec<(u32, u32)> = keys
+                    .iter()
+                    .map(|&k| {
+                        let i = (k & 0xFFFF_FFFF) as usize;
+                        let (dx, dy) = (seg.cx[i] - px, seg.cy[i] - py);
+                        let inv_r = 1.0 / ObsLayout::RADIUS_M;
+                        (((dx * cs + dy * sn) * inv_r).to_bits(), ((-dx * sn + dy * cs) * inv_r).to_bits())
+                    })
+                    .collect();
+                let base = layout.road_offset();
+                let mut got: Vec<(u32, u32)> =
+                    (0..keys.len()).map(|s| (out[base + s * rd].to_bits(), out[base + s * rd + 1].to_bits())).collect();
+                assert!(out[base + keys.len() * rd..].iter().all(|&v| v == 0.0), "unused road slots are zero");
+                want.sort_unstable();
+                got.sort_unstable();
+                assert_eq!(got, want, "step {}", w.step_idx);
+                w.step(&[rng.below(91) as u16]);
+            }
+        }
+        assert!(full > steps / 2, "{full} of {steps} observations had more than R segments within 50 m");
     }
 
     #[test]

@@ -35,8 +35,7 @@ pub fn replay(logs: &ObjectLogs, obj: usize, k: usize, dv: f32, dt_steps: f32) -
     }
     let i0 = tau.floor() as usize;
     let frac = tau - i0 as f32;
-    let base = obj * LOG_STEPS;
-    let fa = &logs.frames[base + i0];
+    let fa = logs.frame(obj, i0);
     if !fa.valid {
         return None;
     }
@@ -44,7 +43,7 @@ pub fn replay(logs: &ObjectLogs, obj: usize, k: usize, dv: f32, dt_steps: f32) -
     if frac == 0.0 || i0 + 1 >= LOG_STEPS {
         return Some(ReplayState { x: fa.x, y: fa.y, heading: fa.heading, vx: fa.vx * scale, vy: fa.vy * scale });
     }
-    let fb = &logs.frames[base + i0 + 1];
+    let fb = logs.frame(obj, i0 + 1);
     if !fb.valid {
         return None;
     }
