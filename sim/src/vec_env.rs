@@ -132,13 +132,19 @@ impl Slot {
 
     /// Load what stepping this env reads first, and its observation rows (`obs`), so that the
     /// misses overlap with the previous env's work (see [`World::touch_next_step`]).
-    fn touch(&self, obs: &[f32]) -> u32 {
+    fn touch(&self, obs: &[f32], d: usize) -> u32 {
         if !self.active {
             return 0;
         }
-        let mut acc = self.world.touch_next_step() ^ self.scratch.touch(self.world.num_agents());
-        for i in (0..obs.len()).step_by(16) {
-            acc = acc.wrapping_add(obs[i].to_bits());
+        let w = &self.world;
+        let mut acc = w.touch_next_step() ^ self.scratch.touch(&w.done);
+        // The rows of live agents only: the others hold zeros that are not written again.
+        for (a, row) in obs.chunks(d).enumerate().take(w.num_agents()) {
+            if !w.done[a] {
+                for i in (0..row.len()).step_by(16) {
+                    acc = acc.wrapping_add(row[i].to_bits());
+                }
+            }
         }
         acc
     }
@@ -415,7 +421,7 @@ impl VecEnv {
         let chunk = |((((slots, obs), (rewards, dones)), act), ended): ChunkItem<'_>| {
             for i in 0..slots.len() {
                 if let Some(next) = slots.get(i + 1) {
-                    std::hint::black_box(next.touch(&obs[(i + 1) * a * d..(i + 2) * a * d]));
+                    std::hint::black_box(next.touch(&obs[(i + 1) * a * d..(i + 2) * a * d], d));
                 }
                 let slot = &mut slots[i];
                 let (o, r) = (&mut obs[i * a * d..(i + 1) * a * d], &mut rewards[i * a..(i + 1) * a]);

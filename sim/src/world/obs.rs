@@ -109,10 +109,10 @@ impl ObsScratch {
         c.segs.reserve(n.saturating_sub(c.segs.len()));
     }
 
-    /// Load the road caches of the first `agents` agents (see [`World::touch_next_step`]).
-    pub fn touch(&self, agents: usize) -> u32 {
+    /// Load the road caches of the agents not `done` (see [`World::touch_next_step`]).
+    pub fn touch(&self, done: &[bool]) -> u32 {
         let mut acc = 0u32;
-        for c in self.roads.iter().take(agents) {
+        for (c, _) in self.roads.iter().zip(done).filter(|(_, d)| !**d) {
             // 24-byte records: a load every 64 bytes touches every line.
             for i in (0..c.segs.len()).step_by(2) {
                 acc = acc.wrapping_add(c.segs[i].id_kind);
