@@ -41,6 +41,18 @@ const LANE_SEARCH_RADII_M: [f32; 4] = [10.0, 20.0, 40.0, LANE_MAX_DISTANCE_M + 0
 /// The search runs over the lane-only grid in growing squares.
 /// A map without lane centrelines has no inside to tell from: no point is outside then.
 pub fn outside_drivable(map: &RoadMap, p: [f32; 2]) -> bool {
+    if map.lane_grid_ends.is_empty() {
+        return false;
+    }
+    match nearest_lane_point(map, p) {
+        Some((d2, q)) => d2 > LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M || sight_line_crosses_edge(map, p, q),
+        None => true,
+    }
+}
+
+/// The nearest lane-centreline point to `p` and its squared distance, exact up to
+/// [`LANE_MAX_DISTANCE_M`] (`None`: no lane centreline that near).
+fn nearest_lane_point(map: &RoadMap, p: [f32; 2]) -> Option<(f32, [f32; 2])> {
     let g = &map.lane_grid;
     // Nearest lane-centreline point, over the lane-only grid. Segments are binned by centre and
     // are at most MAX_SEGMENT_LEN_M long, so a search square of half side r is exact once the
@@ -78,14 +90,11 @@ pub fn outside_drivable(map: &RoadMap, p: [f32; 2]) -> bool {
             break;
         }
     }
-    let Some((d2, q)) = best else {
-        // No lane near: outside, unless the map has no lane centrelines at all.
-        return !map.lane_grid_ends.is_empty();
-    };
-    if d2 > LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M {
-        return true;
-    }
-    // Does the sight line p–q cross a road edge?
+    best
+}
+
+/// Does the sight line p–q cross a road edge?
+fn sight_line_crosses_edge(map: &RoadMap, p: [f32; 2], q: [f32; 2]) -> bool {
     let e = &map.edge_grid;
     let (x0, y0, x1, y1) = e.cell_range(&[p[0].min(q[0]), p[1].min(q[1]), p[0].max(q[0]), p[1].max(q[1])]);
     for cy in y0..=y1 {
@@ -111,6 +120,96 @@ fn nearest_on(ends: &[[f32; 4]], p: [f32; 2], best: &mut Option<(f32, [f32; 2])>
             *best = Some((d2, q));
         }
     }
+}
+
+/// Lane-centreline segments around where an agent was, so that an agent that stays off-road
+/// need not search the lane grid every step (see [`outside_drivable_cached`]).
+#[derive(Clone, Debug, Default)]
+pub struct LaneCache {
+    ref_xy: [f32; 2],
+    /// Every lane segment within this distance of `ref_xy` is in `ends`.
+    radius: f32,
+    valid: bool,
+    /// Segment ends `[ax, ay, bx, by]`, in lane-grid order.
+    ends: Vec<[f32; 4]>,
+}
+
+/// Most segments a [`LaneCache`] holds (its room is reserved up front, so stepping never
+/// allocates); where more lie near, the agent gets the full search.
+pub const LANE_CACHE_CAPACITY: usize = 128;
+/// A cache serves this much travel away from where it was gathered.
+const LANE_CACHE_TRAVEL_M: f32 = 5.0;
+
+impl LaneCache {
+    /// An empty cache with its room reserved.
+    pub fn with_capacity() -> LaneCache {
+        LaneCache { ends: Vec::with_capacity(LANE_CACHE_CAPACITY), ..LaneCache::default() }
+    }
+
+    /// Forget the gathered segments (a new episode or map).
+    pub fn invalidate(&mut self) {
+        self.valid = false;
+    }
+}
+
+/// [`outside_drivable`] through a per-agent [`LaneCache`]: the same answer (up to exact ties
+/// between two nearest lane points) from the few segments near the agent.
+///
+/// The cache holds every lane segment within r of its centre c. For the agent at p, the best
+/// cached distance d_c bounds the true nearest distance d* from above, and the true nearest
+/// segment lies within d* + |p − c| ≤ d_c + |p − c| of c: once that is within r, it is cached
+/// and d_c = d*. Gathered with r = d(c) + 2·travel, the cache answers for `travel` metres.
+pub fn outside_drivable_cached(map: &RoadMap, p: [f32; 2], cache: &mut LaneCache) -> bool {
+    if map.lane_grid_ends.is_empty() {
+        return false;
+    }
+    if cache.valid {
+        let mut best = None;
+        nearest_on(&cache.ends, p, &mut best);
+        let travel = (p[0] - cache.ref_xy[0]).hypot(p[1] - cache.ref_xy[1]);
+        if let Some((d2, q)) = best
+            // A millimetre of slack for the rounding of the distances.
+            && d2.sqrt() + travel + 1e-3 <= cache.radius
+        {
+            return d2 > LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M || sight_line_crosses_edge(map, p, q);
+        }
+    }
+    let best = nearest_lane_point(map, p);
+    cache.valid = false;
+    let Some((d2, q)) = best else {
+        return true;
+    };
+    if d2 <= LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M {
+        gather_lanes(map, p, d2.sqrt() + 2.0 * LANE_CACHE_TRAVEL_M, cache);
+    }
+    d2 > LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M || sight_line_crosses_edge(map, p, q)
+}
+
+/// Fill `cache` with the lane segments within `radius` of `p` (it stays invalid if they do not
+/// fit).
+fn gather_lanes(map: &RoadMap, p: [f32; 2], radius: f32, cache: &mut LaneCache) {
+    cache.ends.clear();
+    let g = &map.lane_grid;
+    // Segments are binned by centre and at most MAX_SEGMENT_LEN_M long.
+    let reach = radius + 0.5 * crate::map::MAX_SEGMENT_LEN_M;
+    let r2 = radius * radius;
+    let (x0, y0, x1, y1) = g.cell_range(&[p[0] - reach, p[1] - reach, p[0] + reach, p[1] + reach]);
+    for cy in y0..=y1 {
+        let row = cy * g.nx;
+        let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
+        for &e in &map.lane_grid_ends[lo..hi] {
+            let q = closest_point_on_segment(p, [e[0], e[1]], [e[2], e[3]]);
+            if (q[0] - p[0]) * (q[0] - p[0]) + (q[1] - p[1]) * (q[1] - p[1]) <= r2 {
+                if cache.ends.len() == cache.ends.capacity() {
+                    return;
+                }
+                cache.ends.push(e);
+            }
+        }
+    }
+    cache.ref_xy = p;
+    cache.radius = radius;
+    cache.valid = true;
 }
 
 #[inline]
@@ -312,6 +411,47 @@ mod tests {
             }
         }
         // Both kinds of answer were exercised.
+        assert!(outside > total / 10 && outside < total * 9 / 10, "{outside} of {total} outside");
+    }
+
+    /// The per-agent lane cache gives the uncached answer along random walks that wander on
+    /// and off the roads of generated and real maps.
+    #[test]
+    fn cached_drivable_test_equals_uncached() {
+        let mut maps: Vec<std::sync::Arc<crate::Scene>> = Vec::new();
+        let source = crate::source::SceneSource::parse("gen:*@0..6").unwrap();
+        for k in 0..source.len() {
+            maps.push(source.get(k).unwrap());
+        }
+        let real = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples");
+        match crate::source::SceneSource::parse(&format!("dir:{}", real.display())) {
+            Ok(src) => maps.extend((0..src.len()).map(|k| src.get(k).unwrap())),
+            Err(e) => eprintln!("SKIP the real maps: {e}"),
+        }
+        let mut rng = crate::rng::Rng::new(5);
+        let (mut outside, mut total) = (0, 0);
+        for scene in &maps {
+            let map = &scene.map;
+            let o = &scene.objects;
+            let mut cache = LaneCache::with_capacity();
+            let (mut p, mut heading) = ([0.0; 2], 0.0f32);
+            for k in 0..600 {
+                if k % 30 == 0 {
+                    // Restart from a logged object's start, off in a random direction.
+                    let i = rng.below(o.num_objects as u64) as usize * crate::scene::LOG_STEPS
+                        + crate::scene::EPISODE_START_STEP;
+                    p = [o.x[i], o.y[i]];
+                    heading = rng.f32() * std::f32::consts::TAU;
+                }
+                heading += (rng.f32() - 0.5) * 0.8;
+                let step = 0.5 + 3.0 * rng.f32();
+                p = [p[0] + step * heading.cos(), p[1] + step * heading.sin()];
+                let (got, want) = (outside_drivable_cached(map, p, &mut cache), outside_drivable(map, p));
+                assert_eq!(got, want, "at {p:?}");
+                outside += want as usize;
+                total += 1;
+            }
+        }
         assert!(outside > total / 10 && outside < total * 9 / 10, "{outside} of {total} outside");
     }
 

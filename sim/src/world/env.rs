@@ -5,7 +5,7 @@
 //! others, then detects collisions, off-road and goals and pays the reward (paper Appendix A).
 //! After warm-up neither allocates: buffers only grow to the largest scene seen.
 
-use super::collision::{DynamicGrid, outside_drivable, touches_edge};
+use super::collision::{DynamicGrid, LaneCache, outside_drivable_cached, touches_edge};
 use super::dynamics::{KinState, bicycle_step, decode_action};
 use super::replay::replay;
 use crate::config::{Control, SimConfig};
@@ -33,7 +33,7 @@ pub struct StepEvents {
     /// Index of the object collided with (vehicle → d_veh, pedestrian/cyclist → d_obj).
     pub collided_with: Option<u32>,
     /// The agent's box touches a road edge, or its centre is beyond one (outside the drivable
-    /// area, see [`outside_drivable`]) (d_off).
+    /// area, see [`super::collision::outside_drivable`]) (d_off).
     pub off_road: bool,
     /// The goal was reached (d_goal).
     pub goal: bool,
@@ -84,6 +84,8 @@ pub struct World {
     /// Per agent: distance to the goal at the last step, and at t₀ (goal-progress shaping).
     goal_dist: Vec<f32>,
     goal_dist0: Vec<f32>,
+    /// Per agent: lane segments around it for the drivable-area test.
+    lane_cache: Vec<LaneCache>,
     grid: DynamicGrid,
     max_radius: f32,
 }
@@ -115,6 +117,7 @@ impl World {
             was_off_road: Vec::new(),
             goal_dist: Vec::new(),
             goal_dist0: Vec::new(),
+            lane_cache: Vec::new(),
             grid: DynamicGrid::default(),
             max_radius: 0.0,
         };
@@ -243,6 +246,13 @@ impl World {
         self.was_off_road.resize(na, false);
         self.goal_dist.clear();
         self.goal_dist0.clear();
+        // Lane caches keep their room across episodes (new ones only for more agents).
+        while self.lane_cache.len() < na {
+            self.lane_cache.push(LaneCache::with_capacity());
+        }
+        for c in &mut self.lane_cache {
+            c.invalidate();
+        }
         for a in 0..na {
             let d = self.goal_distance(self.agents[a] as usize);
             self.goal_dist.push(d);
@@ -459,7 +469,8 @@ impl World {
             // an edge means touching it first, so the drivable-area test runs only for agents
             // that were off-road at the last step (it ends their off-road run once they are back).
             let off_road = touches_edge(&scene.map, &self.obb(j, false))
-                || (self.was_off_road[a] && outside_drivable(&scene.map, [self.x[j], self.y[j]]));
+                || (self.was_off_road[a]
+                    && outside_drivable_cached(&scene.map, [self.x[j], self.y[j]], &mut self.lane_cache[a]));
             self.was_off_road[a] = off_road;
             let (gx, gy) = (o.goal_x[j] - self.x[j], o.goal_y[j] - self.y[j]);
             let goal = hit.is_none() && gx * gx + gy * gy < self.cfg.goal_radius_m * self.cfg.goal_radius_m;

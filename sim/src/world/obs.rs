@@ -392,10 +392,6 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
     let rd = ObsLayout::ROAD_DIM;
     let mut s = 0;
     let frame = EgoFrame { px, py, cos: cs_h, sin: sn };
-    let mut emit = |cs: &CachedSegment, out: &mut [f32]| {
-        write_road_slot(&mut out[base + s * rd..base + (s + 1) * rd], cs, &frame);
-        s += 1;
-    };
     let cut = if within > rn && bracket && nb < BAND && ns < rn && ns + nb >= rn {
         // The cut lies in the bracket. Emit the sure ones and the bracket's winners, merged
         // back into cache order.
@@ -414,10 +410,12 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
                 break;
             }
             if next_sure < next_band {
-                emit(&segs[next_sure as usize], out);
+                write_road_slot(&mut out[base + s * rd..base + (s + 1) * rd], &segs[next_sure as usize], &frame);
+                s += 1;
                 i += 1;
             } else {
-                emit(&segs[next_band as usize], out);
+                write_road_slot(&mut out[base + s * rd..base + (s + 1) * rd], &segs[next_band as usize], &frame);
+                s += 1;
                 k += 1;
             }
         }
@@ -443,7 +441,8 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
             let (dx, dy) = (cs.cx - px, cs.cy - py);
             let d2 = dx * dx + dy * dy;
             if d2 <= r2 && key(d2, cs.id()) <= cut {
-                emit(cs, out);
+                write_road_slot(&mut out[base + s * rd..base + (s + 1) * rd], cs, &frame);
+                s += 1;
             }
         }
         (within > rn).then_some(cut)
