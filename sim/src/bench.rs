@@ -73,13 +73,11 @@ pub fn run(
             let t0 = Instant::now();
             let mut agent_steps = 0u64;
             for _ in 0..cfg.steps_per_repeat {
-                for e in 0..venv.num_envs() {
-                    agent_steps += venv.active_agents(e) as u64;
-                }
                 for a in actions.iter_mut() {
                     *a = rng.below(crate::world::dynamics::NUM_ACTIONS as u64) as u16;
                 }
                 venv.step(&actions, &mut hook);
+                agent_steps += venv.last_agent_steps();
                 if rep > 0 {
                     episodes += venv.finished.len() as u64;
                     episode_steps += venv.finished.iter().map(|f| f.length as u64).sum::<u64>();

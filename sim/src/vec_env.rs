@@ -46,8 +46,10 @@ pub struct FinishedEpisode {
     pub metrics: Option<crate::metrics::EpisodeMetrics>,
 }
 
-/// A run of consecutive envs: ((((slots, obs), (rewards, dones)), actions), ended flags).
-type ChunkItem<'a> = ((((&'a mut [Slot], &'a mut [f32]), (&'a mut [f32], &'a mut [u8])), &'a [u16]), &'a mut [u8]);
+/// A run of consecutive envs: (((((slots, obs), (rewards, dones)), actions), ended flags),
+/// agents stepped).
+type ChunkItem<'a> =
+    (((((&'a mut [Slot], &'a mut [f32]), (&'a mut [f32], &'a mut [u8])), &'a [u16]), &'a mut [u8]), &'a mut [u32]);
 
 /// Runs of consecutive envs per thread in a parallel step (for balance; each run steps its
 /// envs in order, touching the next one's data ahead).
@@ -231,6 +233,8 @@ pub struct VecEnv {
     pub final_obs: Vec<f32>,
     /// `[E]`: the env's episode ended at the last step (set by the parallel step).
     ended: Vec<u8>,
+    /// `[E]`: controlled agents stepped at the last step.
+    stepped: Vec<u32>,
     /// `[E]`: the next episode of each ended env, from the hook, until it is started.
     pending: Vec<Option<EpisodeStart>>,
 }
@@ -287,6 +291,7 @@ impl VecEnv {
             finished: Vec::with_capacity(num_envs),
             final_obs: vec![0.0; n * d],
             ended: vec![0; num_envs],
+            stepped: vec![0; num_envs],
             pending: (0..num_envs).map(|_| None).collect(),
         };
         for (slot, obs) in v.slots.iter_mut().zip(v.obs.chunks_mut(agents_per_env * d)) {
@@ -313,6 +318,11 @@ impl VecEnv {
     pub fn seed(&self, env_idx: usize) -> u64 {
         self.slots[env_idx].seed
     }
+    /// Controlled agents stepped at the last step, over all envs (the agent-steps it made).
+    pub fn last_agent_steps(&self) -> u64 {
+        self.stepped.iter().map(|&n| n as u64).sum()
+    }
+
     /// Controlled agents currently stepped in env `e` (for agent-steps counts).
     pub fn active_agents(&self, env_idx: usize) -> usize {
         let w = &self.slots[env_idx].world;
@@ -418,12 +428,14 @@ impl VecEnv {
         // one (see `Slot::touch`), and flags the envs whose episode ended.
         let threads = if self.parallel { rayon::current_num_threads().max(1) } else { 1 };
         let run = self.slots.len().div_ceil(threads * RUNS_PER_THREAD).max(4);
-        let chunk = |((((slots, obs), (rewards, dones)), act), ended): ChunkItem<'_>| {
+        let chunk = |(((((slots, obs), (rewards, dones)), act), ended), stepped): ChunkItem<'_>| {
             for i in 0..slots.len() {
                 if let Some(next) = slots.get(i + 1) {
                     std::hint::black_box(next.touch(&obs[(i + 1) * a * d..(i + 2) * a * d], d));
                 }
                 let slot = &mut slots[i];
+                stepped[i] =
+                    if slot.active { slot.world.done.iter().take(a).filter(|d| !**d).count() as u32 } else { 0 };
                 let (o, r) = (&mut obs[i * a * d..(i + 1) * a * d], &mut rewards[i * a..(i + 1) * a]);
                 slot.step_and_observe(&act[i * a..(i + 1) * a], o, r, &mut dones[i * a..(i + 1) * a], &cfg);
                 ended[i] = (slot.ended && slot.active) as u8;
@@ -431,6 +443,7 @@ impl VecEnv {
         };
         let slots = &mut self.slots;
         let (obs, rewards, dones, ended) = (&mut self.obs, &mut self.rewards, &mut self.agent_dones, &mut self.ended);
+        let stepped = &mut self.stepped;
         let mut par = || {
             slots
                 .par_chunks_mut(run)
@@ -438,12 +451,13 @@ impl VecEnv {
                 .zip(rewards.par_chunks_mut(run * a).zip(dones.par_chunks_mut(run * a)))
                 .zip(actions.par_chunks(run * a))
                 .zip(ended.par_chunks_mut(run))
+                .zip(stepped.par_chunks_mut(run))
                 .for_each(chunk)
         };
         match (&self.pool, self.parallel) {
             (Some(pool), _) => pool.install(par),
             (None, true) => par(),
-            (None, false) => chunk(((((slots, obs), (rewards, dones)), actions), ended)),
+            (None, false) => chunk((((((slots, obs), (rewards, dones)), actions), ended), stepped)),
         }
         // Episode ends, in env order (deterministic whatever the thread count); the hook is
         // asked for each next episode in that order too.

@@ -26,7 +26,7 @@ pub const WIDTH_NORM: f32 = 5.0;
 /// far from it. The cache holds every segment within d_R + 2·margin of the reference, where d_R
 /// is the R-th nearest distance there (at most 50 m + margin): any segment that can be among
 /// the R nearest within 50 m of a point within the margin is then in the cache.
-pub const ROAD_CACHE_MARGIN_M: f32 = 10.0;
+pub const ROAD_CACHE_MARGIN_M: f32 = 7.0;
 
 /// A cached road segment: everything the observation needs, in one 24-byte record, so the
 /// per-step loop never touches the (shared, cache-cold) scene arrays.
