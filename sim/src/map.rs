@@ -51,6 +51,49 @@ impl Segments {
 }
 
 /// A uniform grid in compressed-row form: items of cell c are `items[start[c]..start[c+1]]`.
+/// One road segment as the observation reads it, in 24 bytes.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SegmentRecord {
+    pub cx: f32,
+    pub cy: f32,
+    pub cos: f32,
+    pub sin: f32,
+    pub half_len: f32,
+    /// Segment index (low [`SegmentRecord::KIND_SHIFT`] bits) and road type above.
+    pub id_kind: u32,
+}
+
+impl SegmentRecord {
+    pub const KIND_SHIFT: u32 = 29;
+    const ID_MASK: u32 = (1 << Self::KIND_SHIFT) - 1;
+    /// Most segments a map may hold (the index must fit below the type).
+    pub const MAX_SEGMENTS: usize = Self::ID_MASK as usize;
+
+    fn of(s: &Segments, i: u32) -> SegmentRecord {
+        let k = i as usize;
+        SegmentRecord {
+            cx: s.cx[k],
+            cy: s.cy[k],
+            cos: s.cos[k],
+            sin: s.sin[k],
+            half_len: s.half_len[k],
+            id_kind: (i & Self::ID_MASK) | ((s.kind[k] as u32) << Self::KIND_SHIFT),
+        }
+    }
+
+    /// The segment's index in [`RoadMap::segments`].
+    #[inline]
+    pub fn id(&self) -> u32 {
+        self.id_kind & Self::ID_MASK
+    }
+
+    /// The segment's [`RoadType`] as an index.
+    #[inline]
+    pub fn kind(&self) -> usize {
+        (self.id_kind >> Self::KIND_SHIFT) as usize
+    }
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct Grid {
     pub min: [f32; 2],
@@ -118,8 +161,9 @@ pub struct RoadMap {
     pub edges: Vec<([f32; 2], [f32; 2])>,
     /// Observation segments by centre.
     pub segment_grid: Grid,
-    /// Centres of `segment_grid.items`, in the same order (a sequential scan for range queries).
-    pub segment_grid_xy: Vec<[f32; 2]>,
+    /// The segments of `segment_grid.items`, in the same order: range queries read them in
+    /// sequence instead of gathering from the per-field arrays.
+    pub segment_grid_records: Vec<SegmentRecord>,
     /// Road-edge segments by bounding box (inflated by the edge half width).
     pub edge_grid: Grid,
     /// Lane-centreline segments only, by centre (the drivable-area test); items index
@@ -199,8 +243,7 @@ impl RoadMap {
         let centre_boxes: Vec<[f32; 4]> =
             (0..segments.len()).map(|i| [segments.cx[i], segments.cy[i], segments.cx[i], segments.cy[i]]).collect();
         let segment_grid = Grid::build(bounds, &centre_boxes);
-        let segment_grid_xy =
-            segment_grid.items.iter().map(|&i| [segments.cx[i as usize], segments.cy[i as usize]]).collect();
+        let segment_grid_records = segment_grid.items.iter().map(|&i| SegmentRecord::of(&segments, i)).collect();
         let h = EDGE_HALF_WIDTH_M;
         let edge_boxes: Vec<[f32; 4]> = edges
             .iter()
@@ -224,7 +267,7 @@ impl RoadMap {
             segments,
             edges,
             segment_grid,
-            segment_grid_xy,
+            segment_grid_records,
             edge_grid,
             lane_grid,
             lane_grid_ends,

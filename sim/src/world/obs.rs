@@ -30,30 +30,7 @@ pub const ROAD_CACHE_MARGIN_M: f32 = 7.0;
 
 /// A cached road segment: everything the observation needs, in one 24-byte record, so the
 /// per-step loop never touches the (shared, cache-cold) scene arrays.
-#[derive(Clone, Copy, Debug, Default)]
-struct CachedSegment {
-    cx: f32,
-    cy: f32,
-    cos: f32,
-    sin: f32,
-    half_len: f32,
-    /// Segment index in the map (low [`KIND_SHIFT`] bits, the tie-break) and road type above.
-    id_kind: u32,
-}
-
-const KIND_SHIFT: u32 = 29;
-const ID_MASK: u32 = (1 << KIND_SHIFT) - 1;
-
-impl CachedSegment {
-    #[inline]
-    fn id(&self) -> u32 {
-        self.id_kind & ID_MASK
-    }
-    #[inline]
-    fn kind(&self) -> usize {
-        (self.id_kind >> KIND_SHIFT) as usize
-    }
-}
+type CachedSegment = crate::map::SegmentRecord;
 
 /// Cached road-segment candidates of one agent.
 #[derive(Clone, Debug, Default)]
@@ -169,7 +146,7 @@ fn refresh_road_cache(
 ) {
     // 2^29 segments is far beyond any map (a JSON file of tens of GB); the tie-break index
     // would wrap past it.
-    assert!(map.segments.len() <= ID_MASK as usize, "{} road segments: too many", map.segments.len());
+    assert!(map.segments.len() <= CachedSegment::MAX_SEGMENTS, "{} road segments: too many", map.segments.len());
     let margin = ROAD_CACHE_MARGIN_M;
     let full = ObsLayout::RADIUS_M + margin;
     // The cut moves by at most the distance travelled since it was measured; 5 m covers the
@@ -213,25 +190,16 @@ fn refresh_road_cache(
 fn gather_segments(c: &mut RoadCache, map: &crate::map::RoadMap, px: f32, py: f32, radius: f32) {
     let r2 = radius * radius;
     let g = &map.segment_grid;
-    let seg = &map.segments;
     let (x0, y0, x1, y1) = g.cell_range(&[px - radius, py - radius, px + radius, py + radius]);
     c.segs.clear();
     for cy in y0..=y1 {
         let row = cy * g.nx;
         let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
         // Cells x0..=x1 of a row are contiguous in the compressed-row layout.
-        for (&si, &[sx, sy]) in g.items[lo..hi].iter().zip(&map.segment_grid_xy[lo..hi]) {
-            let (dx, dy) = (sx - px, sy - py);
+        for r in &map.segment_grid_records[lo..hi] {
+            let (dx, dy) = (r.cx - px, r.cy - py);
             if dx * dx + dy * dy <= r2 {
-                let i = si as usize;
-                c.segs.push(CachedSegment {
-                    cx: sx,
-                    cy: sy,
-                    cos: seg.cos[i],
-                    sin: seg.sin[i],
-                    half_len: seg.half_len[i],
-                    id_kind: (si & ID_MASK) | ((seg.kind[i] as u32) << KIND_SHIFT),
-                });
+                c.segs.push(*r);
             }
         }
     }
