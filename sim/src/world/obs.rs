@@ -128,7 +128,7 @@ fn select_nearest(keys: &mut [u64], n: usize) -> usize {
 /// Candidates whose keys are selected on the stack; larger sets use the env's buffer.
 const STACK_KEYS: usize = 512;
 /// Most candidates inside a step's bracket (more: a full selection instead).
-const BAND: usize = 128;
+const BAND: usize = 64;
 /// Most road slots the bracket serves (more: a full selection every step).
 const SURE: usize = 256;
 
@@ -157,8 +157,11 @@ fn refresh_road_cache(
         gather_segments(c, map, px, py, radius);
         // Keep only what can be selected within the margin: d_R + 2·margin of here.
         let keep = if num_roads > 0 && c.segs.len() >= num_roads {
-            let mut stack = [0u64; STACK_KEYS];
-            let keys = key_buffer(&mut stack, spill, c.segs.len());
+            // The env's buffer (a refresh is rare; a stack array would be zeroed each time).
+            if spill.len() < c.segs.len() {
+                spill.resize(c.segs.len(), 0);
+            }
+            let keys = &mut spill[..c.segs.len()];
             for (k, cs) in keys.iter_mut().zip(&c.segs) {
                 let (dx, dy) = (cs.cx - px, cs.cy - py);
                 *k = key(dx * dx + dy * dy, cs.id());
@@ -330,7 +333,8 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
     // The R nearest within 50 m by key (everything within 50 m when there are at most R).
     // First try the bracket around the last step's R-th nearest distance: what lies below it
     // is surely in, and only what lies inside it needs sorting.
-    let bracket = cache.last_cut.is_finite() && rn <= SURE;
+    // (Cache positions are kept as u16; a cache beyond that always takes the full selection.)
+    let bracket = cache.last_cut.is_finite() && rn <= SURE && segs.len() <= u16::MAX as usize;
     let (lo2, hi2) = if bracket {
         let moved = (px - cache.last_xy[0]).hypot(py - cache.last_xy[1]);
         let lo = (cache.last_cut - moved - 0.01).max(0.0);
@@ -342,18 +346,18 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
     let (mut within, mut ns, mut nb) = (0usize, 0usize, 0usize);
     // Cache positions of the sure ones, and keys and positions of those inside the bracket, in
     // cache order (branch-free appends; the last entry absorbs any overflow).
-    let mut sure = [0u32; SURE];
+    let mut sure = [0u16; SURE];
     let mut band_key = [0u64; BAND];
-    let mut band_pos = [0u32; BAND];
+    let mut band_pos = [0u16; BAND];
     for (i, cs) in segs.iter().enumerate() {
         let (dx, dy) = (cs.cx - px, cs.cy - py);
         let d2 = dx * dx + dy * dy;
         within += (d2 <= r2) as usize;
-        sure[ns.min(SURE - 1)] = i as u32;
+        sure[ns.min(SURE - 1)] = i as u16;
         ns += (d2 < lo2) as usize;
         let b = nb.min(BAND - 1);
         band_key[b] = key(d2, cs.id());
-        band_pos[b] = i as u32;
+        band_pos[b] = i as u16;
         nb += (d2 >= lo2 && d2 <= hi2) as usize;
     }
     let base = layout.road_offset();
@@ -372,8 +376,8 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
             while k < nb && band_key[k] > cut {
                 k += 1;
             }
-            let next_sure = if i < ns { sure[i] } else { u32::MAX };
-            let next_band = if k < nb { band_pos[k] } else { u32::MAX };
+            let next_sure = if i < ns { sure[i] as u32 } else { u32::MAX };
+            let next_band = if k < nb { band_pos[k] as u32 } else { u32::MAX };
             if next_sure == u32::MAX && next_band == u32::MAX {
                 break;
             }
