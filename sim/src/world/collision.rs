@@ -359,6 +359,26 @@ mod tests {
         }
     }
 
+    /// The scenes of a generated source, and the real WOMD maps where they are (read in place,
+    /// never copied), with their ids.
+    fn generated_and_real_scenes(generated: &str) -> Vec<(String, std::sync::Arc<crate::Scene>)> {
+        let mut scenes = Vec::new();
+        let source = crate::source::SceneSource::parse(generated).unwrap();
+        for k in 0..source.len() {
+            scenes.push((source.id(k).unwrap(), source.get(k).unwrap()));
+        }
+        let real = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples");
+        match crate::source::SceneSource::parse(&format!("dir:{}", real.display())) {
+            Ok(src) => {
+                for k in 0..src.len() {
+                    scenes.push((src.id(k).unwrap(), src.get(k).unwrap()));
+                }
+            }
+            Err(e) => eprintln!("SKIP the real maps: {e}"),
+        }
+        scenes
+    }
+
     /// The lane-grid search agrees with a brute-force nearest lane point over every segment, at
     /// random points on and around generated maps of every family.
     #[test]
@@ -382,21 +402,7 @@ mod tests {
                 Some((_, q)) => map.edges.iter().any(|&(a, b)| segments_cross(p, q, a, b)),
             }
         }
-        let mut scenes: Vec<(String, std::sync::Arc<crate::Scene>)> = Vec::new();
-        let source = crate::source::SceneSource::parse("gen:*@0..10").unwrap();
-        for k in 0..source.len() {
-            scenes.push((source.id(k).unwrap(), source.get(k).unwrap()));
-        }
-        // The real WOMD maps too, where they are (read in place, never copied).
-        let real = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples");
-        match crate::source::SceneSource::parse(&format!("dir:{}", real.display())) {
-            Ok(src) => {
-                for k in 0..src.len() {
-                    scenes.push((src.id(k).unwrap(), src.get(k).unwrap()));
-                }
-            }
-            Err(e) => eprintln!("SKIP the real maps: {e}"),
-        }
+        let scenes = generated_and_real_scenes("gen:*@0..10");
         let mut rng = crate::rng::Rng::new(11);
         let (mut outside, mut total) = (0, 0);
         for (id, scene) in &scenes {
@@ -418,19 +424,10 @@ mod tests {
     /// and off the roads of generated and real maps.
     #[test]
     fn cached_drivable_test_equals_uncached() {
-        let mut maps: Vec<std::sync::Arc<crate::Scene>> = Vec::new();
-        let source = crate::source::SceneSource::parse("gen:*@0..6").unwrap();
-        for k in 0..source.len() {
-            maps.push(source.get(k).unwrap());
-        }
-        let real = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples");
-        match crate::source::SceneSource::parse(&format!("dir:{}", real.display())) {
-            Ok(src) => maps.extend((0..src.len()).map(|k| src.get(k).unwrap())),
-            Err(e) => eprintln!("SKIP the real maps: {e}"),
-        }
+        let scenes = generated_and_real_scenes("gen:*@0..6");
         let mut rng = crate::rng::Rng::new(5);
         let (mut outside, mut total) = (0, 0);
-        for scene in &maps {
+        for (id, scene) in &scenes {
             let map = &scene.map;
             let o = &scene.objects;
             let mut cache = LaneCache::with_capacity();
@@ -447,7 +444,7 @@ mod tests {
                 let step = 0.5 + 3.0 * rng.f32();
                 p = [p[0] + step * heading.cos(), p[1] + step * heading.sin()];
                 let (got, want) = (outside_drivable_cached(map, p, &mut cache), outside_drivable(map, p));
-                assert_eq!(got, want, "at {p:?}");
+                assert_eq!(got, want, "{id} at {p:?}");
                 outside += want as usize;
                 total += 1;
             }
