@@ -325,8 +325,7 @@ impl VecEnv {
 
     /// Controlled agents currently stepped in env `e` (for agent-steps counts).
     pub fn active_agents(&self, env_idx: usize) -> usize {
-        let w = &self.slots[env_idx].world;
-        w.done.iter().take(self.agents_per_env).filter(|d| !**d).count()
+        self.slots[env_idx].world.live_agents(self.agents_per_env)
     }
 
     /// Reserve room in every env for scenes of up to `num_objects` objects and `num_segments`
@@ -434,8 +433,7 @@ impl VecEnv {
                     std::hint::black_box(next.touch(&obs[(i + 1) * a * d..(i + 2) * a * d], d));
                 }
                 let slot = &mut slots[i];
-                stepped[i] =
-                    if slot.active { slot.world.done.iter().take(a).filter(|d| !**d).count() as u32 } else { 0 };
+                stepped[i] = if slot.active { slot.world.live_agents(a) as u32 } else { 0 };
                 let (o, r) = (&mut obs[i * a * d..(i + 1) * a * d], &mut rewards[i * a..(i + 1) * a]);
                 slot.step_and_observe(&act[i * a..(i + 1) * a], o, r, &mut dones[i * a..(i + 1) * a], &cfg);
                 ended[i] = (slot.ended && slot.active) as u8;

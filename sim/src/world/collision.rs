@@ -45,7 +45,7 @@ pub fn outside_drivable(map: &RoadMap, p: [f32; 2]) -> bool {
         return false;
     }
     match nearest_lane_point(map, p) {
-        Some((d2, q)) => d2 > LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M || sight_line_crosses_edge(map, p, q),
+        Some((d2, q)) => beyond_nearest_lane(map, p, d2, q),
         None => true,
     }
 }
@@ -171,7 +171,7 @@ pub fn outside_drivable_cached(map: &RoadMap, p: [f32; 2], cache: &mut LaneCache
             // A millimetre of slack for the rounding of the distances.
             && d2.sqrt() + travel + 1e-3 <= cache.radius
         {
-            return d2 > LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M || sight_line_crosses_edge(map, p, q);
+            return beyond_nearest_lane(map, p, d2, q);
         }
     }
     let best = nearest_lane_point(map, p);
@@ -182,6 +182,13 @@ pub fn outside_drivable_cached(map: &RoadMap, p: [f32; 2], cache: &mut LaneCache
     if d2 <= LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M {
         gather_lanes(map, p, d2.sqrt() + 2.0 * LANE_CACHE_TRAVEL_M, cache);
     }
+    beyond_nearest_lane(map, p, d2, q)
+}
+
+/// The drivable-area answer for `p` given its nearest lane point `q` at squared distance `d2`:
+/// too far from any lane, or a road edge between.
+#[inline]
+fn beyond_nearest_lane(map: &RoadMap, p: [f32; 2], d2: f32, q: [f32; 2]) -> bool {
     d2 > LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M || sight_line_crosses_edge(map, p, q)
 }
 

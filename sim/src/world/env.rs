@@ -130,6 +130,11 @@ impl World {
         self.agents.len()
     }
 
+    /// Agents among the first `slots` that are not done (those a step moves).
+    pub fn live_agents(&self, slots: usize) -> usize {
+        self.done.iter().take(slots).filter(|d| !**d).count()
+    }
+
     /// The ego's object index.
     pub fn ego_obj(&self) -> usize {
         self.scene.sdc_idx

@@ -158,10 +158,7 @@ fn refresh_road_cache(
         // Keep only what can be selected within the margin: d_R + 2·margin of here.
         let keep = if num_roads > 0 && c.segs.len() >= num_roads {
             // The env's buffer (a refresh is rare; a stack array would be zeroed each time).
-            if spill.len() < c.segs.len() {
-                spill.resize(c.segs.len(), 0);
-            }
-            let keys = &mut spill[..c.segs.len()];
+            let keys = grown(spill, c.segs.len());
             for (k, cs) in keys.iter_mut().zip(&c.segs) {
                 let (dx, dy) = (cs.cx - px, cs.cy - py);
                 *k = key(dx * dx + dy * dy, cs.id());
@@ -211,14 +208,16 @@ fn gather_segments(c: &mut RoadCache, map: &crate::map::RoadMap, px: f32, py: f3
 /// The first `n` of a stack buffer, or of `spill` (grown to fit) when it is too short.
 #[inline]
 fn key_buffer<'a>(stack: &'a mut [u64; STACK_KEYS], spill: &'a mut Vec<u64>, n: usize) -> &'a mut [u64] {
-    if n <= STACK_KEYS {
-        &mut stack[..n]
-    } else {
-        if spill.len() < n {
-            spill.resize(n, 0);
-        }
-        &mut spill[..n]
+    if n <= STACK_KEYS { &mut stack[..n] } else { grown(spill, n) }
+}
+
+/// The first `n` of `spill`, grown to fit.
+#[inline]
+fn grown(spill: &mut Vec<u64>, n: usize) -> &mut [u64] {
+    if spill.len() < n {
+        spill.resize(n, 0);
     }
+    &mut spill[..n]
 }
 
 /// An agent's position and heading (cos, sin), for moving things into its frame.
