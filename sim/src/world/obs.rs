@@ -23,30 +23,95 @@ pub const LENGTH_NORM: f32 = 10.0;
 pub const WIDTH_NORM: f32 = 5.0;
 
 /// Road candidates are cached around a reference point and refreshed once the agent is this
-/// far from it. The cache holds every segment within d_R + 2·margin of the reference, where d_R
-/// is the R-th nearest distance there (at most 50 m + margin): any segment that can be among
-/// the R nearest within 50 m of a point within the margin is then in the cache.
+/// far from it. The cache holds every segment within d_R + 2·margin of the reference (or a
+/// little more), where d_R is the R-th nearest distance there (at most 50 m + margin): any
+/// segment that can be among the R nearest within 50 m of a point within the margin is then in
+/// the cache.
 pub const ROAD_CACHE_MARGIN_M: f32 = 7.0;
 
-/// A cached road segment: everything the observation needs, in one 24-byte record, so the
-/// per-step loop never touches the (shared, cache-cold) scene arrays.
-type CachedSegment = crate::map::SegmentRecord;
+/// A cached road segment beside its centre: direction, scaled half length, index and type (the
+/// map's [`crate::map::SegmentRecord`] less the centre, which the cache keeps in columns).
+#[derive(Clone, Copy, Debug, Default)]
+struct CachedSegment {
+    cos: f32,
+    sin: f32,
+    /// Half length over [`crate::map::MAX_SEGMENT_LEN_M`] (the slot's feature).
+    half_len_n: f32,
+    id_kind: u32,
+}
 
-/// Cached road-segment candidates of one agent.
+impl CachedSegment {
+    #[inline]
+    fn of(r: &crate::map::SegmentRecord) -> CachedSegment {
+        CachedSegment { cos: r.cos, sin: r.sin, half_len_n: r.half_len * INV_SEG, id_kind: r.id_kind }
+    }
+    #[inline]
+    fn id(&self) -> u32 {
+        self.id_kind & ((1 << crate::map::SegmentRecord::KIND_SHIFT) - 1)
+    }
+    #[inline]
+    fn kind(&self) -> usize {
+        (self.id_kind >> crate::map::SegmentRecord::KIND_SHIFT) as usize
+    }
+}
+
+const INV_SEG: f32 = 1.0 / crate::map::MAX_SEGMENT_LEN_M;
+
+/// Cached road-segment candidates of one agent, in grid order.
 #[derive(Clone, Debug, Default)]
 struct RoadCache {
     ref_xy: [f32; 2],
     valid: bool,
     /// The R the cache was built for.
     num_roads: usize,
-    /// Scanned every step, in grid order. One array of records rather than separate centre
-    /// columns: the cache of every env is read each step and they do not all fit in L2, so
-    /// fewer bytes per env beats a tighter scan loop.
+    /// Centres in columns, so that the per-step distance passes vectorize; the rest of each
+    /// segment in `segs` (24 bytes a segment in all: the caches of every env are read each step
+    /// and do not all fit in L2, so bytes per env count).
+    cx: Vec<f32>,
+    cy: Vec<f32>,
     segs: Vec<CachedSegment>,
     /// Where the agent was at its last observation and the R-th nearest distance then (NaN
-    /// when it had at most R segments within 50 m): the start of this step's bracket.
+    /// when it had at most R segments within 50 m, or is unknown): the start of this step's
+    /// bracket.
     last_xy: [f32; 2],
     last_cut: f32,
+}
+
+impl RoadCache {
+    fn len(&self) -> usize {
+        self.segs.len()
+    }
+
+    fn clear(&mut self) {
+        self.cx.clear();
+        self.cy.clear();
+        self.segs.clear();
+    }
+
+    #[inline]
+    fn push(&mut self, r: &crate::map::SegmentRecord) {
+        self.cx.push(r.cx);
+        self.cy.push(r.cy);
+        self.segs.push(CachedSegment::of(r));
+    }
+
+    /// Keep the segments whose centre lies within `radius` of (px, py), in order.
+    fn retain_within(&mut self, px: f32, py: f32, radius: f32) {
+        let r2 = radius * radius;
+        let mut m = 0;
+        for i in 0..self.len() {
+            let (dx, dy) = (self.cx[i] - px, self.cy[i] - py);
+            if dx * dx + dy * dy <= r2 {
+                self.cx[m] = self.cx[i];
+                self.cy[m] = self.cy[i];
+                self.segs[m] = self.segs[i];
+                m += 1;
+            }
+        }
+        self.cx.truncate(m);
+        self.cy.truncate(m);
+        self.segs.truncate(m);
+    }
 }
 
 /// Reused buffers of one env slot: candidate keys and per-agent road caches. Call
@@ -54,6 +119,7 @@ struct RoadCache {
 #[derive(Clone, Debug, Default)]
 pub struct ObsScratch {
     keys: Vec<u64>,
+    d2: Vec<f32>,
     partner_keys: Vec<u64>,
     roads: Vec<RoadCache>,
     scene_ptr: usize,
@@ -65,6 +131,7 @@ impl ObsScratch {
     pub fn reserve(&mut self, num_objects: usize, num_segments: usize) {
         let n = num_objects.max(num_segments);
         self.keys.reserve(n.saturating_sub(self.keys.len()));
+        self.d2.reserve(num_segments.saturating_sub(self.d2.len()));
         self.partner_keys.reserve(num_objects.saturating_sub(self.partner_keys.len()));
         self.reserved_segments = self.reserved_segments.max(num_segments);
         for c in &mut self.roads {
@@ -83,6 +150,8 @@ impl ObsScratch {
 
     fn reserve_cache(c: &mut RoadCache, n: usize) {
         c.last_cut = f32::NAN;
+        c.cx.reserve(n.saturating_sub(c.cx.len()));
+        c.cy.reserve(n.saturating_sub(c.cy.len()));
         c.segs.reserve(n.saturating_sub(c.segs.len()));
     }
 
@@ -90,9 +159,12 @@ impl ObsScratch {
     pub fn touch(&self, done: &[bool]) -> u32 {
         let mut acc = 0u32;
         for (c, _) in self.roads.iter().zip(done).filter(|(_, d)| !**d) {
-            // 24-byte records: a load every 64 bytes touches every line.
-            for i in (0..c.segs.len()).step_by(2) {
-                acc = acc.wrapping_add(c.segs[i].id_kind);
+            // One load per 64-byte line.
+            for v in c.cx.chunks(16).chain(c.cy.chunks(16)) {
+                acc = acc.wrapping_add(v[0].to_bits());
+            }
+            for v in c.segs.chunks(4) {
+                acc = acc.wrapping_add(v[0].id_kind);
             }
         }
         acc
@@ -129,13 +201,18 @@ fn select_nearest(keys: &mut [u64], n: usize) -> usize {
 const STACK_KEYS: usize = 512;
 /// Most candidates inside a step's bracket (more: a full selection instead).
 const BAND: usize = 64;
-/// Most road slots the bracket serves (more: a full selection every step).
+/// Most road slots listed on the stack before they are written (more: written as found).
 const SURE: usize = 256;
+/// Caches of up to this many segments keep their per-step distances on the stack (larger ones
+/// in the env's buffer).
+const STACK_D2: usize = 256;
 
 /// Gather the road segments around (px, py) for `num_roads` slots (see [`ROAD_CACHE_MARGIN_M`]).
 ///
-/// When the agent's last R-th nearest distance is known, the gathering starts from a disc just
-/// wide enough for it and widens to the full 60 m only if that disc turns out too small.
+/// When the agent's last R-th nearest distance d is known, from a point `moved` away, the R-th
+/// nearest distance here is at most d + moved, so the disc of radius d + moved + 2·margin holds
+/// everything the cache must. Otherwise gather the full 50 m + margin and cut it down to the
+/// R-th nearest distance here + 2·margin.
 fn refresh_road_cache(
     c: &mut RoadCache,
     map: &crate::map::RoadMap,
@@ -146,40 +223,33 @@ fn refresh_road_cache(
 ) {
     // 2^29 segments is far beyond any map (a JSON file of tens of GB); the tie-break index
     // would wrap past it.
-    assert!(map.segments.len() <= CachedSegment::MAX_SEGMENTS, "{} road segments: too many", map.segments.len());
+    assert!(
+        map.segments.len() <= crate::map::SegmentRecord::MAX_SEGMENTS,
+        "{} road segments: too many",
+        map.segments.len()
+    );
     let margin = ROAD_CACHE_MARGIN_M;
     let full = ObsLayout::RADIUS_M + margin;
-    // The cut moves by at most the distance travelled since it was measured; 5 m covers the
-    // travel of any step.
-    let guess =
-        if c.last_cut.is_finite() && num_roads > 0 { (c.last_cut + 2.0 * margin + 5.0).min(full) } else { full };
-    for radius in [guess, full] {
-        gather_segments(c, map, px, py, radius);
-        // Keep only what can be selected within the margin: d_R + 2·margin of here.
-        let keep = if num_roads > 0 && c.segs.len() >= num_roads {
+    let known = c.valid && c.num_roads == num_roads && num_roads > 0 && c.last_cut.is_finite();
+    if known {
+        let moved = (px - c.last_xy[0]).hypot(py - c.last_xy[1]);
+        // 0.01 m of slack for rounding, as in the bracket.
+        gather_segments(c, map, px, py, (c.last_cut + moved + 2.0 * margin + 0.01).min(full));
+    } else {
+        gather_segments(c, map, px, py, full);
+        if num_roads > 0 && c.len() >= num_roads {
             // The env's buffer (a refresh is rare; a stack array would be zeroed each time).
-            let keys = grown(spill, c.segs.len());
-            for (k, cs) in keys.iter_mut().zip(&c.segs) {
-                let (dx, dy) = (cs.cx - px, cs.cy - py);
-                *k = key(dx * dx + dy * dy, cs.id());
+            let keys = grown(spill, c.len());
+            for (i, k) in keys.iter_mut().enumerate() {
+                let (dx, dy) = (c.cx[i] - px, c.cy[i] - py);
+                *k = key(dx * dx + dy * dy, c.segs[i].id());
             }
             let (_, &mut cut, _) = keys.select_nth_unstable(num_roads - 1);
-            f32::from_bits((cut >> 32) as u32).sqrt() + 2.0 * margin
-        } else {
-            f32::INFINITY
-        };
-        if keep > radius && radius < full {
-            // Too narrow: segments beyond it could be needed.
-            continue;
+            let keep = f32::from_bits((cut >> 32) as u32).sqrt() + 2.0 * margin;
+            if keep < full {
+                c.retain_within(px, py, keep);
+            }
         }
-        if keep < radius {
-            let k2 = keep * keep;
-            c.segs.retain(|cs| {
-                let (dx, dy) = (cs.cx - px, cs.cy - py);
-                dx * dx + dy * dy <= k2
-            });
-        }
-        break;
     }
     c.ref_xy = [px, py];
     c.num_roads = num_roads;
@@ -191,7 +261,7 @@ fn gather_segments(c: &mut RoadCache, map: &crate::map::RoadMap, px: f32, py: f3
     let r2 = radius * radius;
     let g = &map.segment_grid;
     let (x0, y0, x1, y1) = g.cell_range(&[px - radius, py - radius, px + radius, py + radius]);
-    c.segs.clear();
+    c.clear();
     for cy in y0..=y1 {
         let row = cy * g.nx;
         let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
@@ -199,7 +269,7 @@ fn gather_segments(c: &mut RoadCache, map: &crate::map::RoadMap, px: f32, py: f3
         for r in &map.segment_grid_records[lo..hi] {
             let (dx, dy) = (r.cx - px, r.cy - py);
             if dx * dx + dy * dy <= r2 {
-                c.segs.push(*r);
+                c.push(r);
             }
         }
     }
@@ -213,9 +283,9 @@ fn key_buffer<'a>(stack: &'a mut [u64; STACK_KEYS], spill: &'a mut Vec<u64>, n: 
 
 /// The first `n` of `spill`, grown to fit.
 #[inline]
-fn grown(spill: &mut Vec<u64>, n: usize) -> &mut [u64] {
+fn grown<T: Copy + Default>(spill: &mut Vec<T>, n: usize) -> &mut [T] {
     if spill.len() < n {
-        spill.resize(n, 0);
+        spill.resize(n, T::default());
     }
     &mut spill[..n]
 }
@@ -230,22 +300,23 @@ struct EgoFrame {
 
 const _: () = assert!(6 + RoadType::COUNT == ObsLayout::ROAD_DIM, "road slot: 6 features, then the one-hot type");
 
-/// One road slot: relative position, half length, half width, direction, one-hot type.
+/// One road slot: relative position, half length, half width, direction, one-hot type, of
+/// cached segment `i`.
 #[inline(always)]
-fn write_road_slot(slot: &mut [f32], cs: &CachedSegment, f: &EgoFrame) {
-    const INV_SEG: f32 = 1.0 / crate::map::MAX_SEGMENT_LEN_M;
+fn write_road_slot(slot: &mut [f32], c: &RoadCache, i: usize, f: &EgoFrame) {
     let inv_r = 1.0 / ObsLayout::RADIUS_M;
     let slot: &mut [f32; ObsLayout::ROAD_DIM] = slot.try_into().expect("a road slot is ROAD_DIM floats");
-    let (dx, dy) = (cs.cx - f.px, cs.cy - f.py);
+    let cs = &c.segs[i];
+    let (dx, dy) = (c.cx[i] - f.px, c.cy[i] - f.py);
     // Position and segment direction in the ego frame.
     let (rx, ry) = (dx * f.cos + dy * f.sin, -dx * f.sin + dy * f.cos);
-    let (c, sg) = (cs.cos * f.cos + cs.sin * f.sin, -cs.cos * f.sin + cs.sin * f.cos);
+    let (co, sg) = (cs.cos * f.cos + cs.sin * f.sin, -cs.cos * f.sin + cs.sin * f.cos);
     *slot = [0.0; ObsLayout::ROAD_DIM];
     slot[0] = rx * inv_r;
     slot[1] = ry * inv_r;
-    slot[2] = cs.half_len * INV_SEG;
+    slot[2] = cs.half_len_n;
     slot[3] = crate::map::EDGE_HALF_WIDTH_M * INV_SEG;
-    slot[4] = c;
+    slot[4] = co;
     slot[5] = sg;
     slot[6 + cs.kind()] = 1.0;
 }
@@ -328,12 +399,10 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
     if !cache.valid || cache.num_roads != rn || ddx * ddx + ddy * ddy > ROAD_CACHE_MARGIN_M * ROAD_CACHE_MARGIN_M {
         refresh_road_cache(cache, map, px, py, rn, &mut scratch.keys);
     }
-    let segs = &cache.segs;
     // The R nearest within 50 m by key (everything within 50 m when there are at most R).
     // First try the bracket around the last step's R-th nearest distance: what lies below it
-    // is surely in, and only what lies inside it needs sorting.
-    // (Cache positions are kept as u16; a cache beyond that always takes the full selection.)
-    let bracket = cache.last_cut.is_finite() && rn <= SURE && segs.len() <= u16::MAX as usize;
+    // is surely in, and only the few inside it need sorting.
+    let bracket = cache.last_cut.is_finite();
     let (lo2, hi2) = if bracket {
         let moved = (px - cache.last_xy[0]).hypot(py - cache.last_xy[1]);
         let lo = (cache.last_cut - moved - 0.01).max(0.0);
@@ -342,82 +411,91 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
     } else {
         (-1.0, -1.0)
     };
-    let (mut within, mut ns, mut nb) = (0usize, 0usize, 0usize);
-    // Cache positions of the sure ones, and keys and positions of those inside the bracket, in
-    // cache order (branch-free appends; the last entry absorbs any overflow).
-    let mut sure = [0u16; SURE];
-    let mut band_key = [0u64; BAND];
-    let mut band_pos = [0u16; BAND];
-    for (i, cs) in segs.iter().enumerate() {
-        let (dx, dy) = (cs.cx - px, cs.cy - py);
+    // Distances², and counts within 50 m, surely in (below the bracket) and inside the
+    // bracket: a pass that vectorizes.
+    let n = cache.len();
+    let mut stack_d2 = [0f32; STACK_D2];
+    let d2s: &mut [f32] = if n <= STACK_D2 { &mut stack_d2[..n] } else { grown(&mut scratch.d2, n) };
+    let (mut within, mut ns, mut nb) = (0u32, 0u32, 0u32);
+    for ((d, &x), &y) in d2s.iter_mut().zip(&cache.cx).zip(&cache.cy) {
+        let (dx, dy) = (x - px, y - py);
         let d2 = dx * dx + dy * dy;
-        within += (d2 <= r2) as usize;
-        sure[ns.min(SURE - 1)] = i as u16;
-        ns += (d2 < lo2) as usize;
-        let b = nb.min(BAND - 1);
-        band_key[b] = key(d2, cs.id());
-        band_pos[b] = i as u16;
-        nb += (d2 >= lo2 && d2 <= hi2) as usize;
+        *d = d2;
+        within += (d2 <= r2) as u32;
+        ns += (d2 < lo2) as u32;
+        nb += (d2 >= lo2 && d2 <= hi2) as u32;
     }
+    let d2s = &*d2s;
+    let (within, ns, nb) = (within as usize, ns as usize, nb as usize);
+    // The cut key, and whether no other segment lies at exactly its distance (then the
+    // distance alone decides).
+    let (cut, untied) = if within <= rn {
+        (key(r2, u32::MAX), true)
+    } else if bracket && nb <= BAND && ns < rn && ns + nb >= rn && n <= u16::MAX as usize {
+        // The cut lies in the bracket: the (R − sure)-th smallest key inside it. Only keys in
+        // the bracket can share its distance. Its members are listed branch-free (which ones
+        // are in is unpredictable; the last entry absorbs the writes after the last member).
+        let mut members = [0u16; BAND + 1];
+        let mut k = 0;
+        for (i, &d2) in d2s.iter().enumerate() {
+            members[k.min(BAND)] = i as u16;
+            k += ((d2 >= lo2) & (d2 <= hi2)) as usize;
+        }
+        let mut band = [0u64; BAND];
+        for (b, &i) in band.iter_mut().zip(&members[..nb]) {
+            *b = key(d2s[i as usize], cache.segs[i as usize].id());
+        }
+        let band = &mut band[..nb];
+        band.sort_unstable();
+        let c = rn - ns - 1;
+        let same = |k: Option<&u64>| k.is_some_and(|k| k >> 32 == band[c] >> 32);
+        (band[c], !same(c.checked_sub(1).and_then(|p| band.get(p))) && !same(band.get(c + 1)))
+    } else {
+        // No usable bracket: select among every candidate within 50 m.
+        let mut stack = [0u64; STACK_KEYS];
+        let keys = key_buffer(&mut stack, &mut scratch.keys, n);
+        let mut m = 0;
+        for (i, &d2) in d2s.iter().enumerate() {
+            keys[m] = key(d2, cache.segs[i].id());
+            m += (d2 <= r2) as usize;
+        }
+        let (_, &mut cut, _) = keys[..m].select_nth_unstable(rn - 1);
+        (cut, false)
+    };
+    // Emit the selected (key ≤ cut, which implies within 50 m) in cache order: listed
+    // branch-free first (which ones are in is unpredictable), then written.
     let base = layout.road_offset();
     let rd = ObsLayout::ROAD_DIM;
-    let mut s = 0;
     let frame = EgoFrame { px, py, cos: cs_h, sin: sn };
-    let cut = if within > rn && bracket && nb < BAND && ns < rn && ns + nb >= rn {
-        // The cut lies in the bracket. Emit the sure ones and the bracket's winners, merged
-        // back into cache order.
-        let mut sorted = [0u64; BAND];
-        sorted[..nb].copy_from_slice(&band_key[..nb]);
-        sorted[..nb].sort_unstable();
-        let cut = sorted[rn - ns - 1];
-        let (mut i, mut k) = (0, 0);
-        loop {
-            while k < nb && band_key[k] > cut {
-                k += 1;
+    let cut_d2 = f32::from_bits((cut >> 32) as u32);
+    let selected = |i: usize, d2: f32| if untied { d2 <= cut_d2 } else { key(d2, cache.segs[i].id()) <= cut };
+    let mut s = 0;
+    if rn <= SURE && n <= u16::MAX as usize {
+        // One entry of room past SURE absorbs the writes after the last selected one.
+        let mut list = [0u16; SURE + 1];
+        if untied {
+            for (i, &d2) in d2s.iter().enumerate() {
+                list[s.min(SURE)] = i as u16;
+                s += (d2 <= cut_d2) as usize;
             }
-            let next_sure = if i < ns { sure[i] as u32 } else { u32::MAX };
-            let next_band = if k < nb { band_pos[k] as u32 } else { u32::MAX };
-            if next_sure == u32::MAX && next_band == u32::MAX {
-                break;
-            }
-            if next_sure < next_band {
-                write_road_slot(&mut out[base + s * rd..base + (s + 1) * rd], &segs[next_sure as usize], &frame);
-                s += 1;
-                i += 1;
-            } else {
-                write_road_slot(&mut out[base + s * rd..base + (s + 1) * rd], &segs[next_band as usize], &frame);
-                s += 1;
-                k += 1;
-            }
-        }
-        Some(cut)
-    } else {
-        let cut = if within <= rn {
-            key(r2, u32::MAX)
         } else {
-            // No usable bracket: select among every candidate within 50 m.
-            let mut stack = [0u64; STACK_KEYS];
-            let keys = key_buffer(&mut stack, &mut scratch.keys, segs.len());
-            let mut m = 0;
-            for cs in segs {
-                let (dx, dy) = (cs.cx - px, cs.cy - py);
-                let d2 = dx * dx + dy * dy;
-                keys[m] = key(d2, cs.id());
-                m += (d2 <= r2) as usize;
+            for (i, &d2) in d2s.iter().enumerate() {
+                list[s.min(SURE)] = i as u16;
+                s += selected(i, d2) as usize;
             }
-            let (_, &mut cut, _) = keys[..m].select_nth_unstable(rn - 1);
-            cut
-        };
-        for cs in segs {
-            let (dx, dy) = (cs.cx - px, cs.cy - py);
-            let d2 = dx * dx + dy * dy;
-            if d2 <= r2 && key(d2, cs.id()) <= cut {
-                write_road_slot(&mut out[base + s * rd..base + (s + 1) * rd], cs, &frame);
+        }
+        for (slot, &i) in out[base..base + s * rd].chunks_exact_mut(rd).zip(&list[..s]) {
+            write_road_slot(slot, cache, i as usize, &frame);
+        }
+    } else {
+        for (i, &d2) in d2s.iter().enumerate() {
+            if selected(i, d2) {
+                write_road_slot(&mut out[base + s * rd..base + (s + 1) * rd], cache, i, &frame);
                 s += 1;
             }
         }
-        (within > rn).then_some(cut)
-    };
+    }
+    let cut = (within > rn).then_some(cut);
     cache.last_xy = [px, py];
     cache.last_cut = cut.map_or(f32::NAN, |c| f32::from_bits((c >> 32) as u32).sqrt());
     debug_assert!(s <= rn);
@@ -451,6 +529,49 @@ mod tests {
         }
     }
 
+    /// Check that agent 0's road slots in `out` hold exactly the R nearest segments within 50 m by
+    /// (distance, index), found by brute force over the whole map. Returns whether more than R
+    /// lay within 50 m, and whether another segment lay at exactly the R-th one's distance.
+    fn check_road_slots(w: &World, layout: &ObsLayout, out: &[f32]) -> (bool, bool) {
+        let rd = ObsLayout::ROAD_DIM;
+        let j = w.agents[0] as usize;
+        let (px, py) = (w.x[j], w.y[j]);
+        let seg = &w.scene.map.segments;
+        let r2 = ObsLayout::RADIUS_M * ObsLayout::RADIUS_M;
+        let mut keys: Vec<u64> = (0..seg.len())
+            .filter_map(|i| {
+                let (dx, dy) = (seg.cx[i] - px, seg.cy[i] - py);
+                let d2 = dx * dx + dy * dy;
+                (d2 <= r2).then(|| key(d2, i as u32))
+            })
+            .collect();
+        keys.sort_unstable();
+        let rn = layout.num_roads;
+        let full = keys.len() > rn;
+        let tied =
+            full && (keys[rn] >> 32 == keys[rn - 1] >> 32 || (rn > 1 && keys[rn - 2] >> 32 == keys[rn - 1] >> 32));
+        keys.truncate(rn);
+        // The slots' (relative x, relative y) bits, as a set, against the brute force's.
+        let (sn, cs) = w.heading[j].sin_cos();
+        let inv_r = 1.0 / ObsLayout::RADIUS_M;
+        let mut want: Vec<(u32, u32)> = keys
+            .iter()
+            .map(|&k| {
+                let i = (k & 0xFFFF_FFFF) as usize;
+                let (dx, dy) = (seg.cx[i] - px, seg.cy[i] - py);
+                (((dx * cs + dy * sn) * inv_r).to_bits(), ((-dx * sn + dy * cs) * inv_r).to_bits())
+            })
+            .collect();
+        let base = layout.road_offset();
+        let mut got: Vec<(u32, u32)> =
+            (0..keys.len()).map(|s| (out[base + s * rd].to_bits(), out[base + s * rd + 1].to_bits())).collect();
+        assert!(out[base + keys.len() * rd..].iter().all(|&v| v == 0.0), "unused road slots are zero");
+        want.sort_unstable();
+        got.sort_unstable();
+        assert_eq!(got, want, "step {}", w.step_idx);
+        (full, tied)
+    }
+
     /// Road slots hold exactly the R nearest segments within 50 m by (distance, index), found by
     /// brute force over the whole map, along random rollouts on generated scenes of every
     /// family (where more than R lie within 50 m, so the bracket and the full selection both
@@ -463,7 +584,6 @@ mod tests {
         for k in 0..source.len() {
             inits.push(apply(&source.get(k).unwrap(), &Perturbation::ZERO).unwrap());
         }
-        let rd = ObsLayout::ROAD_DIM;
         let (mut full, mut steps) = (0, 0);
         for init in inits {
             let mut w = World::new(SimConfig::default(), &init);
@@ -472,43 +592,45 @@ mod tests {
             let mut rng = Rng::new(9);
             while !w.is_over() {
                 write_obs(&w, 0, &layout, &mut out, &mut scratch);
-                let j = w.agents[0] as usize;
-                let (px, py) = (w.x[j], w.y[j]);
-                let seg = &w.scene.map.segments;
-                let r2 = ObsLayout::RADIUS_M * ObsLayout::RADIUS_M;
-                let mut keys: Vec<u64> = (0..seg.len())
-                    .filter_map(|i| {
-                        let (dx, dy) = (seg.cx[i] - px, seg.cy[i] - py);
-                        let d2 = dx * dx + dy * dy;
-                        (d2 <= r2).then(|| key(d2, i as u32))
-                    })
-                    .collect();
-                keys.sort_unstable();
-                keys.truncate(layout.num_roads);
-                full += (keys.len() == layout.num_roads) as usize;
+                full += check_road_slots(&w, &layout, &out).0 as usize;
                 steps += 1;
-                // The slots' (relative x, relative y) bits, as a set, against the brute force's.
-                let (sn, cs) = w.heading[j].sin_cos();
-                let mut want: Vec<(u32, u32)> = keys
-                    .iter()
-                    .map(|&k| {
-                        let i = (k & 0xFFFF_FFFF) as usize;
-                        let (dx, dy) = (seg.cx[i] - px, seg.cy[i] - py);
-                        let inv_r = 1.0 / ObsLayout::RADIUS_M;
-                        (((dx * cs + dy * sn) * inv_r).to_bits(), ((-dx * sn + dy * cs) * inv_r).to_bits())
-                    })
-                    .collect();
-                let base = layout.road_offset();
-                let mut got: Vec<(u32, u32)> =
-                    (0..keys.len()).map(|s| (out[base + s * rd].to_bits(), out[base + s * rd + 1].to_bits())).collect();
-                assert!(out[base + keys.len() * rd..].iter().all(|&v| v == 0.0), "unused road slots are zero");
-                want.sort_unstable();
-                got.sort_unstable();
-                assert_eq!(got, want, "step {}", w.step_idx);
                 w.step(&[rng.below(91) as u16]);
             }
         }
         assert!(full > steps / 2, "{full} of {steps} observations had more than R segments within 50 m");
+    }
+
+    /// Segments at exactly the R-th nearest distance are taken by index: an ego driving along the
+    /// axis of a road whose lines mirror each other, so that the cut falls on a mirrored pair.
+    #[test]
+    fn road_slot_distance_ties_go_by_index() {
+        let mut file = crate::testkit::straight_road(&[crate::testkit::Car::at(0.0, 0.0, 8.0)], 5.5);
+        for (k, y) in [3.5, -3.5, 7.0, -7.0, 11.0, -11.0].into_iter().enumerate() {
+            let mut line = file.roads[2].clone();
+            line.kind = "road_line".into();
+            line.id = Some(10 + k as i64);
+            line.map_element_id = line.id;
+            for p in &mut line.geometry {
+                p.y = y;
+            }
+            file.roads.push(line);
+        }
+        let init = apply(&crate::testkit::compile(&file), &Perturbation::ZERO).unwrap();
+        let layout = ObsLayout::DEFAULT;
+        let mut w = World::new(SimConfig::default(), &init);
+        let mut scratch = ObsScratch::default();
+        let mut out = vec![0.0; layout.dim()];
+        let straight = crate::world::dynamics::encode_action(0.0, 0.0);
+        let (mut tied, mut steps) = (0, 0);
+        while !w.is_over() {
+            write_obs(&w, 0, &layout, &mut out, &mut scratch);
+            let (full, t) = check_road_slots(&w, &layout, &out);
+            assert!(full, "step {}: more than R segments lie within 50 m", w.step_idx);
+            tied += t as usize;
+            steps += 1;
+            w.step(&[straight]);
+        }
+        assert!(tied > steps / 2, "the cut fell on a tie at {tied} of {steps} steps");
     }
 
     #[test]
