@@ -68,6 +68,7 @@ struct Args {
 }
 
 fn main() -> std::process::ExitCode {
+    tpsp_sim::hugepages::reexec();
     let phases = telemetry::init("info", telemetry::LogTo::Stdout);
     let result = match Cli::parse().cmd {
         Cmd::Run(args) => run(args, &phases),

@@ -87,6 +87,8 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
+    // Before any thread starts; the roles it spawns inherit the setting.
+    tpsp_sim::hugepages::reexec();
     // The progress line is the interface: logs below warnings only with RUST_LOG=info.
     tpsp_proto::telemetry::init("warn", tpsp_proto::telemetry::LogTo::Stderr);
     match run() {

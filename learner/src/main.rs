@@ -35,6 +35,7 @@ struct Args {
 }
 
 fn main() -> std::process::ExitCode {
+    tpsp_sim::hugepages::reexec();
     let phases = telemetry::init("info", telemetry::LogTo::Stdout);
     match run(Args::parse(), &phases) {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -48,6 +48,7 @@ fn is_transient(code: tonic::Code) -> bool {
 }
 
 fn main() -> std::process::ExitCode {
+    tpsp_sim::hugepages::reexec();
     tpsp_proto::telemetry::init("info", tpsp_proto::telemetry::LogTo::Stdout);
     let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
         Ok(rt) => rt,

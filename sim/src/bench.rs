@@ -34,6 +34,8 @@ pub struct BenchReport {
     pub mean_episode_len: f64,
     /// Seconds per agent-step of (advance, events, observation), single thread.
     pub phase_s: [f64; 3],
+    /// The heap's page size in use while the envs were held ([`crate::hugepages::status`]).
+    pub heap_pages: String,
 }
 
 pub fn median(v: &[f64]) -> f64 {
@@ -94,6 +96,8 @@ pub fn run(
             }
         }
     });
+    let heap_pages = crate::hugepages::status();
+    drop(venv);
     let phase_s = phase_split(cfg, inits);
     Ok(BenchReport {
         agent_steps_per_s: agent_sps,
@@ -102,6 +106,7 @@ pub fn run(
         episodes,
         mean_episode_len: episode_steps as f64 / episodes.max(1) as f64,
         phase_s,
+        heap_pages,
     })
 }
 

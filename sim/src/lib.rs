@@ -11,6 +11,7 @@
 pub mod bench;
 pub mod config;
 pub mod generate;
+pub mod hugepages;
 pub mod map;
 pub mod math;
 pub mod metrics;

@@ -120,6 +120,7 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
+    tpsp_sim::hugepages::reexec();
     match run() {
         Ok(code) => code,
         Err(e) => {
@@ -288,6 +289,7 @@ fn bench(
     let rep = tpsp_sim::bench::run(&cfg, &inits, |i, sps| eprintln!("  repeat {i}: {:.0} agent-steps/s", sps))?;
     let med = median(&rep.agent_steps_per_s);
     let total: f64 = rep.phase_s.iter().sum();
+    let pages = &rep.heap_pages;
     if json {
         let j = serde_json::json!({
             "scenes": scenes, "envs": envs, "threads": threads, "control": format!("{control:?}"), "obs_dim": obs.dim(),
@@ -295,6 +297,7 @@ fn bench(
             "median_env_steps_per_s": median(&rep.env_steps_per_s), "mean_agents_per_env": rep.mean_agents_per_env,
             "episodes": rep.episodes, "mean_episode_len": rep.mean_episode_len,
             "phase_ns_per_agent_step": {"advance": rep.phase_s[0] * 1e9, "events": rep.phase_s[1] * 1e9, "observation": rep.phase_s[2] * 1e9},
+            "heap_pages": pages,
         });
         println!("{j}");
     } else {
@@ -318,6 +321,7 @@ fn bench(
             rep.phase_s[2] * 1e9,
             100.0 * rep.phase_s[2] / total
         );
+        println!("heap: {pages}");
     }
     Ok(ExitCode::SUCCESS)
 }
