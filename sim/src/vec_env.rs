@@ -132,23 +132,16 @@ impl Slot {
         self.arm_threat(s.track_threat);
     }
 
-    /// Load what stepping this env reads first, and its observation rows (`obs`), so that the
-    /// misses overlap with the previous env's work (see [`World::touch_next_step`]).
-    fn touch(&self, obs: &[f32], d: usize) -> u32 {
+    /// Load what stepping this env reads first, so that the misses overlap with the previous
+    /// env's work (see [`World::touch_next_step`]). Not the observation rows: they are written
+    /// front to back, which the hardware prefetcher follows (touching them too measured 4%
+    /// slower on huge pages).
+    fn touch(&self) -> u32 {
         if !self.active {
             return 0;
         }
         let w = &self.world;
-        let mut acc = w.touch_next_step() ^ self.scratch.touch(&w.done);
-        // The rows of live agents only: the others hold zeros that are not written again.
-        for (a, row) in obs.chunks(d).enumerate().take(w.num_agents()) {
-            if !w.done[a] {
-                for i in (0..row.len()).step_by(16) {
-                    acc = acc.wrapping_add(row[i].to_bits());
-                }
-            }
-        }
-        acc
+        w.touch_next_step() ^ self.scratch.touch(&w.done)
     }
 
     fn step_and_observe(
@@ -430,7 +423,7 @@ impl VecEnv {
         let chunk = |(((((slots, obs), (rewards, dones)), act), ended), stepped): ChunkItem<'_>| {
             for i in 0..slots.len() {
                 if let Some(next) = slots.get(i + 1) {
-                    std::hint::black_box(next.touch(&obs[(i + 1) * a * d..(i + 2) * a * d], d));
+                    std::hint::black_box(next.touch());
                 }
                 let slot = &mut slots[i];
                 stepped[i] = if slot.active { slot.world.live_agents(a) as u32 } else { 0 };
