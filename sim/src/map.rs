@@ -140,8 +140,11 @@ impl Grid {
     /// Inclusive cell index range covered by a box, clamped to the grid.
     #[inline]
     pub fn cell_range(&self, b: &[f32; 4]) -> (usize, usize, usize, usize) {
-        let cx = |x: f32| (((x - self.min[0]) / CELL_M).floor().max(0.0) as usize).min(self.nx - 1);
-        let cy = |y: f32| (((y - self.min[1]) / CELL_M).floor().max(0.0) as usize).min(self.ny - 1);
+        // The float-to-int cast truncates, which is the floor for the non-negative values, and
+        // takes negative values and NaN to 0 (the floor, clamped at 0, would too); it needs no
+        // libm call where the target lacks a rounding instruction.
+        let cx = |x: f32| (((x - self.min[0]) / CELL_M) as usize).min(self.nx - 1);
+        let cy = |y: f32| (((y - self.min[1]) / CELL_M) as usize).min(self.ny - 1);
         (cx(b[0]), cy(b[1]), cx(b[2]), cy(b[3]))
     }
 

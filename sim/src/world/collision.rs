@@ -279,7 +279,11 @@ impl Default for DynamicGrid {
 
 #[inline]
 fn cell_of(v: f32) -> i32 {
-    (v / CELL_M).floor() as i32
+    // The floor, without a libm call where the target lacks a rounding instruction: the cast
+    // truncates (saturating, NaN to 0), one less below zero.
+    let q = v / CELL_M;
+    let t = q as i32;
+    t.saturating_sub((q < t as f32) as i32)
 }
 
 #[inline]
@@ -350,6 +354,17 @@ impl DynamicGrid {
 mod tests {
     use super::*;
     use crate::testkit::{Car, compile, straight_road};
+
+    #[test]
+    fn cell_of_is_the_floor() {
+        let mut rng = crate::rng::Rng::new(5);
+        let mut values = vec![0.0, -0.0, CELL_M, -CELL_M, 0.5 * CELL_M, -0.5 * CELL_M, 1e-30, -1e-30, 3e12, -3e12];
+        values.extend((0..10_000).map(|_| rng.range(-1000.0, 1000.0) as f32));
+        for v in values {
+            assert_eq!(cell_of(v), (v / CELL_M).floor() as i32, "v = {v}");
+        }
+        assert_eq!(cell_of(f32::NAN), 0);
+    }
 
     #[test]
     fn outside_drivable_is_beyond_a_road_edge() {

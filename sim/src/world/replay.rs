@@ -33,7 +33,8 @@ pub fn replay(logs: &ObjectLogs, obj: usize, k: usize, dv: f32, dt_steps: f32) -
     if !(EPISODE_START_STEP as f32..=(LOG_STEPS - 1) as f32).contains(&tau) {
         return None;
     }
-    let i0 = tau.floor() as usize;
+    // τ ≥ 0 here, so the truncating cast is the floor.
+    let i0 = tau as usize;
     let frac = tau - i0 as f32;
     let fa = logs.frame(obj, i0);
     if !fa.valid {
