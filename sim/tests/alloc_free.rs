@@ -6,10 +6,10 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use tpsp_sim::SimConfig;
 use tpsp_sim::rng::Rng;
 use tpsp_sim::testkit::sample_inits;
 use tpsp_sim::vec_env::{EpisodeStart, VecEnv};
+use tpsp_sim::{ObsLayout, SimConfig};
 
 struct Counting;
 static COUNTING: AtomicBool = AtomicBool::new(false);
@@ -42,14 +42,15 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn step_allocates_nothing_after_warm_up() {
-    for threads in [1, 2] {
+    // The gpudrive preset too: its road caches outgrow the stack buffers.
+    for (threads, obs) in [(1, ObsLayout::DEFAULT), (2, ObsLayout::DEFAULT), (2, ObsLayout::GPUDRIVE)] {
         let inits = sample_inits();
         let mut next = 0usize;
         let mut hook = |e: usize| {
             next += 1;
             EpisodeStart::new(inits[(e * 7 + next) % inits.len()].clone(), next as u64)
         };
-        let mut venv = VecEnv::new(SimConfig::default(), 16, 1, threads, &mut hook).unwrap();
+        let mut venv = VecEnv::new(SimConfig { obs, ..SimConfig::default() }, 16, 1, threads, &mut hook).unwrap();
         let max_objects = inits.iter().map(|i| i.scene.objects.num_objects).max().unwrap_or(0);
         let max_segments = inits.iter().map(|i| i.scene.map.segments.len()).max().unwrap_or(0);
         venv.reserve(max_objects, max_segments);
@@ -73,6 +74,11 @@ fn step_allocates_nothing_after_warm_up() {
             COUNTING.store(false, Ordering::SeqCst);
             ALLOCS.load(Ordering::SeqCst)
         });
-        assert_eq!(allocs, 0, "VecEnv::step allocated {allocs} times in 400 steps on {threads} thread(s)");
+        assert_eq!(
+            allocs,
+            0,
+            "VecEnv::step allocated {allocs} times in 400 steps on {threads} thread(s), obs dim {}",
+            obs.dim()
+        );
     }
 }
