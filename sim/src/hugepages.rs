@@ -9,13 +9,16 @@
 //!
 //! It does nothing when `TPSP_HUGEPAGES=0`, when `GLIBC_TUNABLES` is already set (the user's
 //! choice stands; children of a re-run process inherit it), when the kernel's mode is `always`
-//! or `never`, off Linux/glibc, and under valgrind (which would not follow the re-run).
+//! or `never`, off Linux/glibc, under valgrind (which would not follow the re-run), and in the
+//! re-run process itself.
 
 /// The environment variable that turns the re-run off (`0`).
 pub const OPT_OUT_VAR: &str = "TPSP_HUGEPAGES";
 const TUNABLES_VAR: &str = "GLIBC_TUNABLES";
 const TUNABLE: &str = "glibc.malloc.hugetlb=1";
 const THP_MODE_PATH: &str = "/sys/kernel/mm/transparent_hugepage/enabled";
+/// Set in the re-run process's environment.
+const RERUN_MARKER: &str = "TPSP_HUGEPAGES_RERUN";
 
 /// Re-run this process with glibc's heap on transparent huge pages, where that changes
 /// anything (see the module docs). Call first thing in `main`, before any thread starts.
@@ -24,7 +27,10 @@ pub fn reexec() {
     if !cfg!(all(target_os = "linux", target_env = "gnu")) {
         return;
     }
-    if std::env::var_os(OPT_OUT_VAR).is_some_and(|v| v == "0") || std::env::var_os(TUNABLES_VAR).is_some() {
+    // The marker guards against a loop should the loader ever drop the tunable (as it does for
+    // set-uid programs).
+    let off = std::env::var_os(OPT_OUT_VAR).is_some_and(|v| v == "0");
+    if off || std::env::var_os(TUNABLES_VAR).is_some() || std::env::var_os(RERUN_MARKER).is_some() {
         return;
     }
     if std::env::var_os("LD_PRELOAD").is_some_and(|v| v.to_string_lossy().contains("vgpreload")) {
@@ -43,7 +49,8 @@ fn run_again() {
     let mut args = std::env::args_os();
     let arg0 = args.next().unwrap_or_else(|| exe.clone().into_os_string());
     // `exec` returns only if it failed; go on with ordinary pages then.
-    let err = std::process::Command::new(&exe).arg0(arg0).args(args).env(TUNABLES_VAR, TUNABLE).exec();
+    let err =
+        std::process::Command::new(&exe).arg0(arg0).args(args).env(TUNABLES_VAR, TUNABLE).env(RERUN_MARKER, "1").exec();
     eprintln!(
         "note: could not re-run {} with {TUNABLES_VAR}={TUNABLE} ({err}); going on with 4 KiB pages",
         exe.display()

@@ -9,7 +9,8 @@ fn heap_line(env: &[(&str, &str)]) -> String {
     cmd.args(["bench", "--scenes", "gen:car_following@0..2", "--envs", "2", "--threads", "1"])
         .args(["--steps", "3", "--repeats", "1"])
         .env_remove("GLIBC_TUNABLES")
-        .env_remove(tpsp_sim::hugepages::OPT_OUT_VAR);
+        .env_remove(tpsp_sim::hugepages::OPT_OUT_VAR)
+        .env_remove("TPSP_HUGEPAGES_RERUN");
     for (k, v) in env {
         cmd.env(k, v);
     }
