@@ -50,7 +50,6 @@ impl Segments {
     }
 }
 
-/// A uniform grid in compressed-row form: items of cell c are `items[start[c]..start[c+1]]`.
 /// One road segment as the observation reads it, in 24 bytes.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct SegmentRecord {
@@ -84,16 +83,29 @@ impl SegmentRecord {
     /// The segment's index in [`RoadMap::segments`].
     #[inline]
     pub fn id(&self) -> u32 {
-        self.id_kind & Self::ID_MASK
+        Self::id_of(self.id_kind)
     }
 
     /// The segment's [`RoadType`] as an index.
     #[inline]
     pub fn kind(&self) -> usize {
-        (self.id_kind >> Self::KIND_SHIFT) as usize
+        Self::kind_of(self.id_kind)
+    }
+
+    /// The index part of a packed `id_kind`.
+    #[inline]
+    pub fn id_of(id_kind: u32) -> u32 {
+        id_kind & Self::ID_MASK
+    }
+
+    /// The road-type part of a packed `id_kind`, as an index.
+    #[inline]
+    pub fn kind_of(id_kind: u32) -> usize {
+        (id_kind >> Self::KIND_SHIFT) as usize
     }
 }
 
+/// A uniform grid in compressed-row form: items of cell c are `items[start[c]..start[c+1]]`.
 #[derive(Clone, Debug, Default)]
 pub struct Grid {
     pub min: [f32; 2],

@@ -47,11 +47,11 @@ impl CachedSegment {
     }
     #[inline]
     fn id(&self) -> u32 {
-        self.id_kind & ((1 << crate::map::SegmentRecord::KIND_SHIFT) - 1)
+        crate::map::SegmentRecord::id_of(self.id_kind)
     }
     #[inline]
     fn kind(&self) -> usize {
-        (self.id_kind >> crate::map::SegmentRecord::KIND_SHIFT) as usize
+        crate::map::SegmentRecord::kind_of(self.id_kind)
     }
 }
 
