@@ -10,7 +10,8 @@ use crate::config::SimConfig;
 use crate::perturb::EpisodeInit;
 use crate::threat::{ThreatConfig, step_threat};
 use crate::world::{ObsScratch, World, write_obs};
-use rayon::prelude::*;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, PoisonError};
 
 /// What the hook returns for an env that needs a new episode.
 #[derive(Clone, Debug)]
@@ -53,7 +54,91 @@ type ChunkItem<'a> =
 
 /// Runs of consecutive envs per thread in a parallel step (for balance; each run steps its
 /// envs in order, touching the next one's data ahead).
-const RUNS_PER_THREAD: usize = 8;
+const RUNS_PER_THREAD: usize = 16;
+
+/// How long the calling thread of [`for_each_from_both_ends`] spins for the items its helpers
+/// took before it yields the core instead (a helper finishes one run in tens of µs; past this
+/// it has more likely lost its core, as when the roles of a 2-core host share it).
+const HELPER_SPIN: std::time::Duration = std::time::Duration::from_micros(200);
+
+/// Apply `f` to every item on the current rayon pool. The calling thread takes items from the
+/// front and the pool's other threads from the back, so that with two threads each env stays
+/// on the same core from step to step (its data stays in that core's cache) while the meeting
+/// point follows the load.
+///
+/// The calling thread never waits for a helper to start: with none awake it takes every item
+/// itself. It waits only for the items a helper took, spinning first. (rayon's fork-join puts
+/// a waiting thread to sleep, and on a VM the wake-up that ends each parallel step measured
+/// 15–25 µs, some 8% of a step of 256 envs.) No allocation: `rayon::join` keeps its job on the
+/// stack.
+fn for_each_from_both_ends<I>(items: I, f: impl Fn(I::Item) + Sync)
+where
+    I: DoubleEndedIterator + Send,
+    I::Item: Send,
+{
+    let helpers = rayon::current_num_threads().saturating_sub(1);
+    if helpers == 0 {
+        items.for_each(f);
+        return;
+    }
+    struct Queue<I> {
+        items: I,
+        taken: usize,
+        drained: bool,
+    }
+    /// Counts an item as done when dropped, so that a panicking item cannot leave the calling
+    /// thread waiting (the panic then resumes when the join returns).
+    struct DoneOnDrop<'a>(&'a AtomicUsize);
+    impl Drop for DoneOnDrop<'_> {
+        fn drop(&mut self) {
+            self.0.fetch_add(1, Ordering::Release);
+        }
+    }
+    let queue = Mutex::new(Queue { items, taken: 0, drained: false });
+    let done = AtomicUsize::new(0);
+    let next = |back: bool| {
+        let mut q = queue.lock().unwrap_or_else(PoisonError::into_inner);
+        if q.drained {
+            return None;
+        }
+        let item = if back { q.items.next_back() } else { q.items.next() };
+        match item {
+            Some(_) => q.taken += 1,
+            None => q.drained = true,
+        }
+        item
+    };
+    let work = |back: bool| {
+        while let Some(item) = next(back) {
+            let _done = DoneOnDrop(&done);
+            f(item);
+        }
+    };
+    // Helpers n ≥ 1 each take from the back, and the last leaves room for one more thread.
+    fn help(k: usize, work: &(impl Fn(bool) + Sync)) {
+        if k <= 1 {
+            work(true);
+        } else {
+            rayon::join(|| work(true), || help(k - 1, work));
+        }
+    }
+    rayon::join(
+        || {
+            work(false);
+            // Every item is taken now (the queue is drained): wait for the helpers' last ones.
+            let taken = queue.lock().unwrap_or_else(PoisonError::into_inner).taken;
+            let t0 = std::time::Instant::now();
+            while done.load(Ordering::Acquire) < taken {
+                if t0.elapsed() < HELPER_SPIN {
+                    std::hint::spin_loop();
+                } else {
+                    std::thread::yield_now();
+                }
+            }
+        },
+        || help(helpers, &work),
+    );
+}
 
 /// One env slot: the world, scratch and per-episode bookkeeping.
 #[derive(Debug)]
@@ -417,7 +502,8 @@ impl VecEnv {
         assert_eq!(actions.len(), self.slots.len() * a, "actions must be [num_envs][agents_per_env]");
         let cfg = self.cfg;
         // Each task steps a run of consecutive envs, touching the next env's data while it steps
-        // one (see `Slot::touch`), and flags the envs whose episode ended.
+        // one (see `Slot::touch`), and flags the envs whose episode ended. The runs are taken
+        // from both ends (see `for_each_from_both_ends`).
         let threads = if self.parallel { rayon::current_num_threads().max(1) } else { 1 };
         let run = self.slots.len().div_ceil(threads * RUNS_PER_THREAD).max(4);
         let chunk = |(((((slots, obs), (rewards, dones)), act), ended), stepped): ChunkItem<'_>| {
@@ -436,14 +522,14 @@ impl VecEnv {
         let (obs, rewards, dones, ended) = (&mut self.obs, &mut self.rewards, &mut self.agent_dones, &mut self.ended);
         let stepped = &mut self.stepped;
         let mut par = || {
-            slots
-                .par_chunks_mut(run)
-                .zip(obs.par_chunks_mut(run * a * d))
-                .zip(rewards.par_chunks_mut(run * a).zip(dones.par_chunks_mut(run * a)))
-                .zip(actions.par_chunks(run * a))
-                .zip(ended.par_chunks_mut(run))
-                .zip(stepped.par_chunks_mut(run))
-                .for_each(chunk)
+            let runs = slots
+                .chunks_mut(run)
+                .zip(obs.chunks_mut(run * a * d))
+                .zip(rewards.chunks_mut(run * a).zip(dones.chunks_mut(run * a)))
+                .zip(actions.chunks(run * a))
+                .zip(ended.chunks_mut(run))
+                .zip(stepped.chunks_mut(run));
+            for_each_from_both_ends(runs, chunk)
         };
         match (&self.pool, self.parallel) {
             (Some(pool), _) => pool.install(par),
@@ -515,12 +601,8 @@ impl VecEnv {
         let (slots, obs, pending) = (&mut self.slots, &mut self.obs, &mut self.pending);
         if self.parallel && starts > 1 {
             let mut par = || {
-                slots
-                    .par_iter_mut()
-                    .zip(obs.par_chunks_mut(a * d))
-                    .zip(pending.par_iter_mut())
-                    .with_min_len(8)
-                    .for_each(start)
+                let items = slots.iter_mut().zip(obs.chunks_mut(a * d)).zip(pending.iter_mut());
+                for_each_from_both_ends(items.filter(|(_, next)| next.is_some()), start)
             };
             match &self.pool {
                 Some(pool) => pool.install(par),
@@ -528,6 +610,63 @@ impl VecEnv {
             }
         } else {
             slots.iter_mut().zip(obs.chunks_mut(a * d)).zip(pending.iter_mut()).for_each(start);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::for_each_from_both_ends;
+    use std::sync::atomic::{AtomicU32, Ordering};
+
+    fn pool(threads: usize) -> rayon::ThreadPool {
+        rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap()
+    }
+
+    #[test]
+    fn both_ends_visit_every_item_once() {
+        for threads in 1..=4 {
+            let pool = pool(threads);
+            for n in [0usize, 1, 2, 3, 17, 256] {
+                let seen: Vec<AtomicU32> = (0..n).map(|_| AtomicU32::new(0)).collect();
+                pool.install(|| {
+                    for_each_from_both_ends(seen.iter().enumerate(), |(i, c)| {
+                        // Uneven work, so that the threads meet at different points.
+                        std::hint::black_box((0..(i % 7) * 1000).sum::<usize>());
+                        c.fetch_add(1, Ordering::Relaxed);
+                    })
+                });
+                let counts: Vec<u32> = seen.iter().map(|c| c.load(Ordering::Relaxed)).collect();
+                assert!(counts.iter().all(|&c| c == 1), "{threads} threads, {n} items: {counts:?}");
+            }
+        }
+    }
+
+    /// A panicking item neither hangs the step nor is swallowed, and the other threads still
+    /// finish every other item.
+    #[test]
+    fn both_ends_pass_a_panic_on() {
+        for threads in [2, 3] {
+            for bad in [0usize, 31, 63] {
+                let seen: Vec<AtomicU32> = (0..64).map(|_| AtomicU32::new(0)).collect();
+                let pool = pool(threads);
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    pool.install(|| {
+                        for_each_from_both_ends(seen.iter().enumerate(), |(i, c)| {
+                            assert_ne!(i, bad, "item {bad} fails");
+                            c.fetch_add(1, Ordering::Relaxed);
+                        })
+                    })
+                }));
+                assert!(r.is_err(), "the panic of item {bad} must reach the caller");
+                for (i, c) in seen.iter().enumerate() {
+                    assert_eq!(
+                        c.load(Ordering::Relaxed),
+                        (i != bad) as u32,
+                        "item {i} ({threads} threads, item {bad} failed)"
+                    );
+                }
+            }
         }
     }
 }

@@ -51,5 +51,7 @@ fn two_threads_match_serial_bit_for_bit() {
         assert!(!serial.ends.is_empty(), "episodes must end and reset in 200 steps");
         same(&serial, &parallel);
         same(&serial, &run(cfg, 1, agents, 200));
+        // More threads than this machine's cores: several helpers share the back of the queue.
+        same(&serial, &run(cfg, 4, agents, 200));
     }
 }
