@@ -123,7 +123,9 @@ fn nearest_on(ends: &[[f32; 4]], p: [f32; 2], best: &mut Option<(f32, [f32; 2])>
 }
 
 /// Lane-centreline segments around where an agent was, so that an agent that stays off-road
-/// need not search the lane grid every step (see [`outside_drivable_cached`]).
+/// need not search the lane grid every step (see [`outside_drivable_cached`]). Or, for an agent
+/// far from every lane, how far it can go before a lane can come within
+/// [`LANE_MAX_DISTANCE_M`].
 #[derive(Clone, Debug, Default)]
 pub struct LaneCache {
     ref_xy: [f32; 2],
@@ -132,6 +134,10 @@ pub struct LaneCache {
     valid: bool,
     /// Segment ends `[ax, ay, bx, by]`, in lane-grid order.
     ends: Vec<[f32; 4]>,
+    /// When positive (and `valid` is false): no lane point lies within
+    /// `LANE_MAX_DISTANCE_M + far_slack` of `ref_xy`, so any point less than `far_slack` from
+    /// it is outside the drivable area.
+    far_slack: f32,
 }
 
 /// Most segments a [`LaneCache`] holds (its room is reserved up front, so stepping never
@@ -139,6 +145,10 @@ pub struct LaneCache {
 pub const LANE_CACHE_CAPACITY: usize = 128;
 /// A cache serves this much travel away from where it was gathered.
 const LANE_CACHE_TRAVEL_M: f32 = 5.0;
+/// An agent found farther than [`LANE_MAX_DISTANCE_M`] from every lane has the square of this
+/// much more half side searched too, so that it is known to stay outside for up to this much
+/// travel.
+const FAR_SLACK_M: f32 = 20.0;
 
 impl LaneCache {
     /// An empty cache with its room reserved.
@@ -149,6 +159,7 @@ impl LaneCache {
     /// Forget the gathered segments (a new episode or map).
     pub fn invalidate(&mut self) {
         self.valid = false;
+        self.far_slack = 0.0;
     }
 }
 
@@ -159,30 +170,71 @@ impl LaneCache {
 /// cached distance d_c bounds the true nearest distance d* from above, and the true nearest
 /// segment lies within d* + |p − c| ≤ d_c + |p − c| of c: once that is within r, it is cached
 /// and d_c = d*. Gathered with r = d(c) + 2·travel, the cache answers for `travel` metres.
+/// When it no longer answers, d_c still bounds d*, so the segments within d_c + 2·travel of p
+/// hold the nearest one: they are gathered straight away, without searching for it first.
+///
+/// An agent with no lane within 80 m + s of c is outside anywhere less than s from c: then
+/// the cache keeps only that.
 pub fn outside_drivable_cached(map: &RoadMap, p: [f32; 2], cache: &mut LaneCache) -> bool {
     if map.lane_grid_ends.is_empty() {
         return false;
     }
+    let travel = (p[0] - cache.ref_xy[0]).hypot(p[1] - cache.ref_xy[1]);
+    // A millimetre of slack for the rounding of the distances, here and below.
+    if !cache.valid && travel + 1e-3 < cache.far_slack {
+        return true;
+    }
+    let mut bound = None;
     if cache.valid {
         let mut best = None;
         nearest_on(&cache.ends, p, &mut best);
-        let travel = (p[0] - cache.ref_xy[0]).hypot(p[1] - cache.ref_xy[1]);
-        if let Some((d2, q)) = best
-            // A millimetre of slack for the rounding of the distances.
-            && d2.sqrt() + travel + 1e-3 <= cache.radius
-        {
-            return beyond_nearest_lane(map, p, d2, q);
+        if let Some((d2, q)) = best {
+            if d2.sqrt() + travel + 1e-3 <= cache.radius {
+                return beyond_nearest_lane(map, p, d2, q);
+            }
+            bound = Some(d2.sqrt());
         }
     }
-    let best = nearest_lane_point(map, p);
     cache.valid = false;
-    let Some((d2, q)) = best else {
+    cache.far_slack = 0.0;
+    if let Some(b) = bound.filter(|&b| b <= LANE_MAX_DISTANCE_M) {
+        gather_lanes(map, p, b + 2.0 * LANE_CACHE_TRAVEL_M, cache);
+        let mut best = None;
+        if cache.valid {
+            // The nearest lane point is within b of p, so it is gathered.
+            nearest_on(&cache.ends, p, &mut best);
+        }
+        if let Some((d2, q)) = best {
+            return beyond_nearest_lane(map, p, d2, q);
+        }
+        cache.valid = false;
+    }
+    let best = nearest_lane_point(map, p);
+    let Some((d2, q)) = best.filter(|&(d2, _)| d2 <= LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M) else {
+        // Nothing within 80 m: find out for how much travel that holds.
+        let free = lane_free_radius(map, p, LANE_MAX_DISTANCE_M + FAR_SLACK_M);
+        cache.ref_xy = p;
+        cache.far_slack = free - LANE_MAX_DISTANCE_M;
         return true;
     };
-    if d2 <= LANE_MAX_DISTANCE_M * LANE_MAX_DISTANCE_M {
-        gather_lanes(map, p, d2.sqrt() + 2.0 * LANE_CACHE_TRAVEL_M, cache);
-    }
+    gather_lanes(map, p, d2.sqrt() + 2.0 * LANE_CACHE_TRAVEL_M, cache);
     beyond_nearest_lane(map, p, d2, q)
+}
+
+/// A radius, at most `upto`, within which no lane-centreline point lies around `p`.
+fn lane_free_radius(map: &RoadMap, p: [f32; 2], upto: f32) -> f32 {
+    let g = &map.lane_grid;
+    // Segments are binned by centre and at most MAX_SEGMENT_LEN_M long: the cells within
+    // `upto` + half that of p hold every segment that comes within `upto`.
+    let reach = upto + 0.5 * crate::map::MAX_SEGMENT_LEN_M;
+    let (x0, y0, x1, y1) = g.cell_range(&[p[0] - reach, p[1] - reach, p[0] + reach, p[1] + reach]);
+    let mut best = None;
+    for cy in y0..=y1 {
+        let row = cy * g.nx;
+        let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
+        nearest_on(&map.lane_grid_ends[lo..hi], p, &mut best);
+    }
+    best.map_or(upto, |(d2, _): (f32, _)| d2.sqrt().min(upto))
 }
 
 /// The drivable-area answer for `p` given its nearest lane point `q` at squared distance `d2`:
@@ -448,30 +500,52 @@ mod tests {
     fn cached_drivable_test_equals_uncached() {
         let scenes = generated_and_real_scenes("gen:*@0..6");
         let mut rng = crate::rng::Rng::new(5);
-        let (mut outside, mut total) = (0, 0);
+        let (mut outside, mut total, mut far) = (0, 0, 0);
         for (id, scene) in &scenes {
             let map = &scene.map;
             let o = &scene.objects;
             let mut cache = LaneCache::with_capacity();
-            let (mut p, mut heading) = ([0.0; 2], 0.0f32);
-            for k in 0..600 {
+            let (mut p, mut heading, mut turn) = ([0.0; 2], 0.0f32, 0.8);
+            for k in 0..900 {
                 if k % 30 == 0 {
-                    // Restart from a logged object's start, off in a random direction.
+                    // Restart from a logged object's start, off in a random direction; every
+                    // third walk goes nearly straight, far from every lane.
                     let i = rng.below(o.num_objects as u64) as usize * crate::scene::LOG_STEPS
                         + crate::scene::EPISODE_START_STEP;
                     p = [o.x[i], o.y[i]];
                     heading = rng.f32() * std::f32::consts::TAU;
+                    turn = if k % 90 == 60 { 0.05 } else { 0.8 };
                 }
-                heading += (rng.f32() - 0.5) * 0.8;
-                let step = 0.5 + 3.0 * rng.f32();
+                if turn < 0.1 && k % 30 == 15 {
+                    // Out and back.
+                    heading += std::f32::consts::PI;
+                }
+                heading += (rng.f32() - 0.5) * turn;
+                let step = if turn < 0.1 { 6.0 } else { 0.5 + 3.0 * rng.f32() };
                 p = [p[0] + step * heading.cos(), p[1] + step * heading.sin()];
                 let (got, want) = (outside_drivable_cached(map, p, &mut cache), outside_drivable(map, p));
                 assert_eq!(got, want, "{id} at {p:?}");
                 outside += want as usize;
+                // What the cache holds is what it claims: the nearest lane point, or no lane
+                // point within 80 m + the slack of where it was left.
+                if cache.valid {
+                    let mut best = None;
+                    nearest_on(&cache.ends, p, &mut best);
+                    let exact = nearest_lane_point(map, p).map(|b| b.0);
+                    assert_eq!(best.map(|b| b.0), exact, "{id} at {p:?}");
+                } else if cache.far_slack > 0.0 {
+                    let mut best = None;
+                    nearest_on(&map.lane_grid_ends, cache.ref_xy, &mut best);
+                    let d = best.map_or(f32::INFINITY, |b| b.0.sqrt());
+                    assert!(d >= LANE_MAX_DISTANCE_M + cache.far_slack - 1e-3, "{id}: {d} m from {:?}", cache.ref_xy);
+                    far += 1;
+                }
                 total += 1;
             }
         }
         assert!(outside > total / 10 && outside < total * 9 / 10, "{outside} of {total} outside");
+        // The far-from-every-lane answers were exercised too.
+        assert!(far > total / 50, "{far} of {total} far");
     }
 
     #[test]
