@@ -578,6 +578,7 @@ impl VecEnv {
             }
             match hook(e) {
                 Some(next) => {
+                    std::hint::black_box(World::touch_episode_start(&next.init));
                     self.pending[e] = Some(next);
                     starts += 1;
                 }

@@ -355,6 +355,42 @@ impl World {
         acc
     }
 
+    /// Load what starting an episode of `init` reads first: the objects' attributes and first
+    /// log frames, and the map's segment records around the ego's start (the first observation
+    /// gathers them). A new episode's scene is cold; touching it as soon as it is known lets
+    /// those misses overlap instead of following one another through the reset. Returns a
+    /// value to pass to `std::hint::black_box` so the loads stay.
+    pub fn touch_episode_start(init: &EpisodeInit) -> u32 {
+        let o = &init.scene.objects;
+        let n = o.num_objects;
+        let mut acc = 0u32;
+        // One load per 64-byte line (16 f32, 2 or more 24-byte records).
+        for j in (0..n).step_by(16) {
+            for v in [&o.length, &o.width, &o.goal_x, &o.goal_y] {
+                acc = acc.wrapping_add(v[j].to_bits());
+            }
+        }
+        for j in (0..n).step_by(64) {
+            acc = acc.wrapping_add(o.kind[j] as u32);
+        }
+        for j in (0..n).step_by(2) {
+            acc = acc.wrapping_add(o.frame(j, crate::scene::EPISODE_START_STEP).x.to_bits());
+        }
+        let map = &init.scene.map;
+        let g = &map.segment_grid;
+        let r = crate::config::ObsLayout::RADIUS_M + super::obs::ROAD_CACHE_MARGIN_M;
+        let (px, py) = (init.ego.x, init.ego.y);
+        let (x0, y0, x1, y1) = g.cell_range(&[px - r, py - r, px + r, py + r]);
+        for cy in y0..=y1 {
+            let row = cy * g.nx;
+            let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
+            for rec in map.segment_grid_records[lo..hi].iter().step_by(2) {
+                acc = acc.wrapping_add(rec.id_kind);
+            }
+        }
+        acc
+    }
+
     /// Has the episode ended (the ego is done in `sdc` mode, every agent in `all_vehicles`
     /// mode, or time is up)?
     pub fn is_over(&self) -> bool {
