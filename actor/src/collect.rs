@@ -173,7 +173,7 @@ impl Collector {
         policy: &Policy,
         w: &mut ChunkWriter<'_>,
         num_steps: usize,
-        mut hook: impl FnMut(usize) -> Planned,
+        mut hook: impl FnMut(usize) -> Planned + Send,
         finished: &mut Vec<FinishedEpisode>,
     ) -> anyhow::Result<()> {
         let e_n = venv.num_envs();

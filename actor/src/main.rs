@@ -298,12 +298,12 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let mut ended_ids: Vec<String> = Vec::new();
     let stop_sim = stop.clone();
     // Set once the scene queue closed while stopping; the chunk being filled is then dropped.
-    let scenes_closed = std::cell::Cell::new(false);
+    let scenes_closed = std::sync::atomic::AtomicBool::new(false);
     // Any plan seen, kept once: the stand-in episode for envs that reset after the queue closed.
     let mut stand_in: Option<Planned> = None;
     let mut next = |e: usize, ids: &mut Vec<String>, ended: Option<&mut Vec<String>>| -> Planned {
         let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.scene_wait").entered();
-        let got = if scenes_closed.get() { None } else { scene_rx.blocking_recv() };
+        let got = if scenes_closed.load(Ordering::Relaxed) { None } else { scene_rx.blocking_recv() };
         drop(wait);
         match got {
             Some((s, id)) => {
@@ -319,7 +319,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             // The control thread has stopped because the run is over: the env gets a stand-in
             // episode until the chunk ends, and the chunk is dropped.
             None if stop_sim.load(Ordering::SeqCst) && stand_in.is_some() => {
-                scenes_closed.set(true);
+                scenes_closed.store(true, Ordering::Relaxed);
                 stand_in.clone().expect("checked above")
             }
             None => {
@@ -364,7 +364,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             |e| next(e, &mut scene_ids, Some(&mut ended_ids)),
             &mut finished,
         )?;
-        if scenes_closed.get() {
+        if scenes_closed.load(Ordering::Relaxed) {
             tracing::info!("the run is over and no more scenes come: the last chunk is dropped");
             break;
         }

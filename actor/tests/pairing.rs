@@ -16,7 +16,7 @@ const T: usize = 32;
 
 /// Run `chunks` chunks where every episode is paired, its perturbed start built by `z_of`.
 fn run_pairs(
-    z_of: impl Fn(usize) -> Perturbation,
+    z_of: impl Fn(usize) -> Perturbation + Send,
     chunks: usize,
 ) -> (Vec<ThreatPair>, tpsp_actor::collect::PairCounts) {
     let source = SceneSource::parse("gen:*@0..20").unwrap();

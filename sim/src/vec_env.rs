@@ -10,8 +10,6 @@ use crate::config::SimConfig;
 use crate::perturb::EpisodeInit;
 use crate::threat::{ThreatConfig, step_threat};
 use crate::world::{ObsScratch, World, write_obs};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Mutex, PoisonError};
 
 /// What the hook returns for an env that needs a new episode.
 #[derive(Clone, Debug)]
@@ -47,98 +45,28 @@ pub struct FinishedEpisode {
     pub metrics: Option<crate::metrics::EpisodeMetrics>,
 }
 
-/// A run of consecutive envs: (((((slots, obs), (rewards, dones)), actions), ended flags),
-/// agents stepped).
-type ChunkItem<'a> =
-    (((((&'a mut [Slot], &'a mut [f32]), (&'a mut [f32], &'a mut [u8])), &'a [u16]), &'a mut [u8]), &'a mut [u32]);
+mod par;
+
+/// A run of consecutive envs and their rows of every per-step buffer.
+struct Run<'a> {
+    /// Index of the run's first env.
+    first: usize,
+    slots: &'a mut [Slot],
+    obs: &'a mut [f32],
+    final_obs: &'a mut [f32],
+    rewards: &'a mut [f32],
+    dones: &'a mut [u8],
+    actions: &'a [u16],
+    ended: &'a mut [u8],
+    terminated: &'a mut [u8],
+    truncated: &'a mut [u8],
+    stepped: &'a mut [u32],
+    pending: &'a mut [Option<EpisodeStart>],
+}
 
 /// Runs of consecutive envs per thread in a parallel step (for balance; each run steps its
-/// envs in order, touching the next one's data ahead).
+/// envs in order, touching the next one's data ahead), at most [`par::MAX_RUNS`] in all.
 const RUNS_PER_THREAD: usize = 16;
-
-/// How long the calling thread of [`for_each_from_both_ends`] spins for the items its helpers
-/// took before it yields the core instead (a helper finishes one run in tens of µs; past this
-/// it has more likely lost its core, as when the roles of a 2-core host share it).
-const HELPER_SPIN: std::time::Duration = std::time::Duration::from_micros(200);
-
-/// Apply `f` to every item on the current rayon pool. The calling thread takes items from the
-/// front and the pool's other threads from the back, so that with two threads each env stays
-/// on the same core from step to step (its data stays in that core's cache) while the meeting
-/// point follows the load.
-///
-/// The calling thread never waits for a helper to start: with none awake it takes every item
-/// itself. It waits only for the items a helper took, spinning first. (rayon's fork-join puts
-/// a waiting thread to sleep, and on a VM the wake-up that ends each parallel step measured
-/// 15–25 µs, some 8% of a step of 256 envs.) No allocation: `rayon::join` keeps its job on the
-/// stack.
-fn for_each_from_both_ends<I>(items: I, f: impl Fn(I::Item) + Sync)
-where
-    I: DoubleEndedIterator + Send,
-    I::Item: Send,
-{
-    let helpers = rayon::current_num_threads().saturating_sub(1);
-    if helpers == 0 {
-        items.for_each(f);
-        return;
-    }
-    struct Queue<I> {
-        items: I,
-        taken: usize,
-        drained: bool,
-    }
-    /// Counts an item as done when dropped, so that a panicking item cannot leave the calling
-    /// thread waiting (the panic then resumes when the join returns).
-    struct DoneOnDrop<'a>(&'a AtomicUsize);
-    impl Drop for DoneOnDrop<'_> {
-        fn drop(&mut self) {
-            self.0.fetch_add(1, Ordering::Release);
-        }
-    }
-    let queue = Mutex::new(Queue { items, taken: 0, drained: false });
-    let done = AtomicUsize::new(0);
-    let next = |back: bool| {
-        let mut q = queue.lock().unwrap_or_else(PoisonError::into_inner);
-        if q.drained {
-            return None;
-        }
-        let item = if back { q.items.next_back() } else { q.items.next() };
-        match item {
-            Some(_) => q.taken += 1,
-            None => q.drained = true,
-        }
-        item
-    };
-    let work = |back: bool| {
-        while let Some(item) = next(back) {
-            let _done = DoneOnDrop(&done);
-            f(item);
-        }
-    };
-    // Helpers n ≥ 1 each take from the back, and the last leaves room for one more thread.
-    fn help(k: usize, work: &(impl Fn(bool) + Sync)) {
-        if k <= 1 {
-            work(true);
-        } else {
-            rayon::join(|| work(true), || help(k - 1, work));
-        }
-    }
-    rayon::join(
-        || {
-            work(false);
-            // Every item is taken now (the queue is drained): wait for the helpers' last ones.
-            let taken = queue.lock().unwrap_or_else(PoisonError::into_inner).taken;
-            let t0 = std::time::Instant::now();
-            while done.load(Ordering::Acquire) < taken {
-                if t0.elapsed() < HELPER_SPIN {
-                    std::hint::spin_loop();
-                } else {
-                    std::thread::yield_now();
-                }
-            }
-        },
-        || help(helpers, &work),
-    );
-}
 
 /// One env slot: the world, scratch and per-episode bookkeeping.
 #[derive(Debug)]
@@ -161,6 +89,8 @@ struct Slot {
     threat_cfg: ThreatConfig,
     threat: Vec<f32>,
     last_threat: Vec<f32>,
+    /// The summary of the episode that ended at this step, until it is collected.
+    summary: Option<FinishedEpisode>,
 }
 
 /// Room reserved for threat series: T + 1 = 81 states of an 80-step episode, with slack.
@@ -183,6 +113,7 @@ impl Slot {
             threat_cfg: ThreatConfig::default(),
             threat: Vec::new(),
             last_threat: Vec::new(),
+            summary: None,
         };
         slot.arm_threat(s.track_threat);
         slot
@@ -198,6 +129,35 @@ impl Slot {
             }
             self.threat.push(step_threat(&self.world, &self.threat_cfg).c_t);
         }
+    }
+
+    /// Sum up the episode that ended at this step as env `env_idx` (into `summary`), keep its
+    /// threat series and re-arm the metrics (`tracking`). Returns whether it was truncated.
+    fn finish_episode(&mut self, env_idx: usize, tracking: bool) -> bool {
+        if self.tracking_threat {
+            std::mem::swap(&mut self.threat, &mut self.last_threat);
+            self.threat.clear();
+        } else {
+            self.last_threat.clear();
+        }
+        let w = &self.world;
+        let truncated = w.truncated();
+        self.summary = Some(FinishedEpisode {
+            env_idx,
+            seed: self.seed,
+            ego_return: w.episode_return[0],
+            length: w.step_idx as u32,
+            collided: self.collided,
+            off_road: self.off_road,
+            goal: self.goal,
+            truncated,
+            metrics: self.metrics.take().map(|m| m.finish(w)),
+        });
+        if self.metrics.is_none() && tracking {
+            // Re-armed by `start`.
+            self.metrics = Some(crate::metrics::MetricsTracker::new(w));
+        }
+        truncated
     }
 
     fn start(&mut self, s: &EpisodeStart) {
@@ -490,184 +450,135 @@ impl VecEnv {
     }
 
     /// Step every env with `actions` (`[E][A]`), auto-resetting ended episodes via `hook`.
-    pub fn step(&mut self, actions: &[u16], mut hook: impl FnMut(usize) -> EpisodeStart) {
+    pub fn step(&mut self, actions: &[u16], mut hook: impl FnMut(usize) -> EpisodeStart + Send) {
         self.step_with(actions, |e| Some(hook(e)))
     }
 
     /// Like [`VecEnv::step`], but `hook` may return `None`: the ended env is then parked (not
     /// stepped, observations left as they are) until [`VecEnv::start_env`].
-    pub fn step_with(&mut self, actions: &[u16], mut hook: impl FnMut(usize) -> Option<EpisodeStart>) {
+    ///
+    /// In parallel (see [`par::two_phase`]): each run of envs is stepped and its ended episodes
+    /// summed up; then, on this thread and in env order (so deterministic whatever the thread
+    /// count), the summaries are collected and the hook is asked for each next episode; then
+    /// the new episodes start (a reset and a first observation each). The hook is called
+    /// inside that parallel step (on a thread of the VecEnv's own pool where it has one),
+    /// hence `Send`; while it blocks, the other threads wait.
+    pub fn step_with(&mut self, actions: &[u16], mut hook: impl FnMut(usize) -> Option<EpisodeStart> + Send) {
         let a = self.agents_per_env;
         let d = self.cfg.obs.dim();
         assert_eq!(actions.len(), self.slots.len() * a, "actions must be [num_envs][agents_per_env]");
-        let cfg = self.cfg;
-        // Each task steps a run of consecutive envs, touching the next env's data while it steps
-        // one (see `Slot::touch`), and flags the envs whose episode ended. The runs are taken
-        // from both ends (see `for_each_from_both_ends`).
+        let (cfg, tracking) = (self.cfg, self.tracking);
         let threads = if self.parallel { rayon::current_num_threads().max(1) } else { 1 };
-        let run = self.slots.len().div_ceil(threads * RUNS_PER_THREAD).max(4);
-        let chunk = |(((((slots, obs), (rewards, dones)), act), ended), stepped): ChunkItem<'_>| {
-            for i in 0..slots.len() {
-                if let Some(next) = slots.get(i + 1) {
+        let num_runs = (threads * RUNS_PER_THREAD).min(par::MAX_RUNS);
+        let run = self.slots.len().div_ceil(num_runs).max(4);
+        let finished = &mut self.finished;
+        let runs = self
+            .slots
+            .chunks_mut(run)
+            .zip(self.obs.chunks_mut(run * a * d))
+            .zip(self.final_obs.chunks_mut(run * a * d))
+            .zip(self.rewards.chunks_mut(run * a))
+            .zip(self.agent_dones.chunks_mut(run * a))
+            .zip(actions.chunks(run * a))
+            .zip(self.ended.chunks_mut(run))
+            .zip(self.terminated.chunks_mut(run))
+            .zip(self.truncated.chunks_mut(run))
+            .zip(self.stepped.chunks_mut(run))
+            .zip(self.pending.chunks_mut(run))
+            .enumerate()
+            .map(
+                |(
+                    k,
+                    (
+                        (
+                            (
+                                (((((((slots, obs), final_obs), rewards), dones), actions), ended), terminated),
+                                truncated,
+                            ),
+                            stepped,
+                        ),
+                        pending,
+                    ),
+                )| Run {
+                    first: k * run,
+                    slots,
+                    obs,
+                    final_obs,
+                    rewards,
+                    dones,
+                    actions,
+                    ended,
+                    terminated,
+                    truncated,
+                    stepped,
+                    pending,
+                },
+            );
+        // Phase 1: step each env of the run, touching the next env's data while it steps one (see
+        // `Slot::touch`), and sum up the episodes that ended.
+        let step_run = |r: &mut Run<'_>| {
+            for i in 0..r.slots.len() {
+                if let Some(next) = r.slots.get(i + 1) {
                     std::hint::black_box(next.touch());
                 }
-                let slot = &mut slots[i];
-                stepped[i] = if slot.active { slot.world.live_agents(a) as u32 } else { 0 };
-                let (o, r) = (&mut obs[i * a * d..(i + 1) * a * d], &mut rewards[i * a..(i + 1) * a]);
-                slot.step_and_observe(&act[i * a..(i + 1) * a], o, r, &mut dones[i * a..(i + 1) * a], &cfg);
-                ended[i] = (slot.ended && slot.active) as u8;
-            }
-        };
-        let slots = &mut self.slots;
-        let (obs, rewards, dones, ended) = (&mut self.obs, &mut self.rewards, &mut self.agent_dones, &mut self.ended);
-        let stepped = &mut self.stepped;
-        let mut par = || {
-            let runs = slots
-                .chunks_mut(run)
-                .zip(obs.chunks_mut(run * a * d))
-                .zip(rewards.chunks_mut(run * a).zip(dones.chunks_mut(run * a)))
-                .zip(actions.chunks(run * a))
-                .zip(ended.chunks_mut(run))
-                .zip(stepped.chunks_mut(run));
-            for_each_from_both_ends(runs, chunk)
-        };
-        match (&self.pool, self.parallel) {
-            (Some(pool), _) => pool.install(par),
-            (None, true) => par(),
-            (None, false) => chunk((((((slots, obs), (rewards, dones)), actions), ended), stepped)),
-        }
-        // Episode ends, in env order (deterministic whatever the thread count); the hook is
-        // asked for each next episode in that order too.
-        self.finished.clear();
-        self.terminated.fill(0);
-        self.truncated.fill(0);
-        let mut starts = 0;
-        for e in 0..self.slots.len() {
-            if self.ended[e] == 0 {
-                continue;
-            }
-            let slot = &mut self.slots[e];
-            if slot.tracking_threat {
-                std::mem::swap(&mut slot.threat, &mut slot.last_threat);
-                slot.threat.clear();
-            } else {
-                slot.last_threat.clear();
-            }
-            let w = &slot.world;
-            let truncated = w.truncated();
-            self.terminated[e] = (!truncated) as u8;
-            self.truncated[e] = truncated as u8;
-            self.finished.push(FinishedEpisode {
-                env_idx: e,
-                seed: slot.seed,
-                ego_return: w.episode_return[0],
-                length: w.step_idx as u32,
-                collided: slot.collided,
-                off_road: slot.off_road,
-                goal: slot.goal,
-                truncated,
-                metrics: slot.metrics.take().map(|m| m.finish(w)),
-            });
-            if slot.metrics.is_none() && self.tracking {
-                // Re-armed by `start` below.
-                slot.metrics = Some(crate::metrics::MetricsTracker::new(w));
-            }
-            if truncated {
-                let r = e * a * d..(e + 1) * a * d;
-                self.final_obs[r.clone()].copy_from_slice(&self.obs[r]);
-            }
-            match hook(e) {
-                Some(next) => {
-                    std::hint::black_box(World::touch_episode_start(&next.init));
-                    self.pending[e] = Some(next);
-                    starts += 1;
-                }
-                None => {
-                    slot.active = false;
-                    slot.tracking_threat = false;
+                let slot = &mut r.slots[i];
+                let (rows, agents) = (i * a * d..(i + 1) * a * d, i * a..(i + 1) * a);
+                r.stepped[i] = if slot.active { slot.world.live_agents(a) as u32 } else { 0 };
+                let (o, rw, dn) =
+                    (&mut r.obs[rows.clone()], &mut r.rewards[agents.clone()], &mut r.dones[agents.clone()]);
+                slot.step_and_observe(&r.actions[agents], o, rw, dn, &cfg);
+                let ended = slot.ended && slot.active;
+                r.ended[i] = ended as u8;
+                (r.terminated[i], r.truncated[i]) = (0, 0);
+                if ended {
+                    let truncated = slot.finish_episode(r.first + i, tracking);
+                    (r.terminated[i], r.truncated[i]) = ((!truncated) as u8, truncated as u8);
+                    if truncated {
+                        r.final_obs[rows.clone()].copy_from_slice(&r.obs[rows]);
+                    }
                 }
             }
-        }
-        // Start the new episodes (a reset and a first observation each), in parallel when
-        // there are several.
-        if starts == 0 {
-            return;
-        }
-        let start = |((slot, obs), next): ((&mut Slot, &mut [f32]), &mut Option<EpisodeStart>)| {
-            if let Some(next) = next.take() {
-                slot.start(&next);
-                slot.observe(obs, &cfg);
-            }
         };
-        let (slots, obs, pending) = (&mut self.slots, &mut self.obs, &mut self.pending);
-        if self.parallel && starts > 1 {
-            let mut par = || {
-                let items = slots.iter_mut().zip(obs.chunks_mut(a * d)).zip(pending.iter_mut());
-                for_each_from_both_ends(items.filter(|(_, next)| next.is_some()), start)
-            };
-            match &self.pool {
-                Some(pool) => pool.install(par),
-                None => par(),
-            }
-        } else {
-            slots.iter_mut().zip(obs.chunks_mut(a * d)).zip(pending.iter_mut()).for_each(start);
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::for_each_from_both_ends;
-    use std::sync::atomic::{AtomicU32, Ordering};
-
-    fn pool(threads: usize) -> rayon::ThreadPool {
-        rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap()
-    }
-
-    #[test]
-    fn both_ends_visit_every_item_once() {
-        for threads in 1..=4 {
-            let pool = pool(threads);
-            for n in [0usize, 1, 2, 3, 17, 256] {
-                let seen: Vec<AtomicU32> = (0..n).map(|_| AtomicU32::new(0)).collect();
-                pool.install(|| {
-                    for_each_from_both_ends(seen.iter().enumerate(), |(i, c)| {
-                        // Uneven work, so that the threads meet at different points.
-                        std::hint::black_box((0..(i % 7) * 1000).sum::<usize>());
-                        c.fetch_add(1, Ordering::Relaxed);
-                    })
-                });
-                let counts: Vec<u32> = seen.iter().map(|c| c.load(Ordering::Relaxed)).collect();
-                assert!(counts.iter().all(|&c| c == 1), "{threads} threads, {n} items: {counts:?}");
-            }
-        }
-    }
-
-    /// A panicking item neither hangs the step nor is swallowed, and the other threads still
-    /// finish every other item.
-    #[test]
-    fn both_ends_pass_a_panic_on() {
-        for threads in [2, 3] {
-            for bad in [0usize, 31, 63] {
-                let seen: Vec<AtomicU32> = (0..64).map(|_| AtomicU32::new(0)).collect();
-                let pool = pool(threads);
-                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    pool.install(|| {
-                        for_each_from_both_ends(seen.iter().enumerate(), |(i, c)| {
-                            assert_ne!(i, bad, "item {bad} fails");
-                            c.fetch_add(1, Ordering::Relaxed);
-                        })
-                    })
-                }));
-                assert!(r.is_err(), "the panic of item {bad} must reach the caller");
-                for (i, c) in seen.iter().enumerate() {
-                    assert_eq!(
-                        c.load(Ordering::Relaxed),
-                        (i != bad) as u32,
-                        "item {i} ({threads} threads, item {bad} failed)"
-                    );
+        // Between: the summaries and the hook, in env order.
+        let collect = |runs: &mut [Option<Run<'_>>]| {
+            finished.clear();
+            // A run can be missing only when a helper panicked on it (the panic resumes after).
+            for r in runs.iter_mut().flatten() {
+                for i in 0..r.slots.len() {
+                    if r.ended[i] == 0 {
+                        continue;
+                    }
+                    let slot = &mut r.slots[i];
+                    finished.extend(slot.summary.take());
+                    match hook(r.first + i) {
+                        Some(next) => {
+                            std::hint::black_box(World::touch_episode_start(&next.init));
+                            r.pending[i] = Some(next);
+                        }
+                        None => {
+                            slot.active = false;
+                            slot.tracking_threat = false;
+                        }
+                    }
                 }
             }
+        };
+        // Phase 2: the new episodes.
+        let wants_start = |r: &Run<'_>| r.pending.iter().any(Option::is_some);
+        let start_run = |r: &mut Run<'_>| {
+            for i in 0..r.slots.len() {
+                if let Some(next) = r.pending[i].take() {
+                    let slot = &mut r.slots[i];
+                    slot.start(&next);
+                    slot.observe(&mut r.obs[i * a * d..(i + 1) * a * d], &cfg);
+                }
+            }
+        };
+        let parallel = self.parallel;
+        let step = || par::two_phase(parallel, runs, step_run, collect, wants_start, start_run);
+        match &self.pool {
+            Some(pool) => pool.install(step),
+            None => step(),
         }
     }
 }
