@@ -462,13 +462,18 @@ impl VecEnv {
     /// count), the summaries are collected and the hook is asked for each next episode; then
     /// the new episodes start (a reset and a first observation each). The hook is called
     /// inside that parallel step (on a thread of the VecEnv's own pool where it has one),
-    /// hence `Send`; while it blocks, the other threads wait.
+    /// hence `Send`. While it runs, the pool's other threads wait for it, spinning at first and
+    /// then sleeping between checks; so it must not use or wait on that rayon pool itself.
     pub fn step_with(&mut self, actions: &[u16], mut hook: impl FnMut(usize) -> Option<EpisodeStart> + Send) {
         let a = self.agents_per_env;
         let d = self.cfg.obs.dim();
         assert_eq!(actions.len(), self.slots.len() * a, "actions must be [num_envs][agents_per_env]");
         let (cfg, tracking) = (self.cfg, self.tracking);
-        let threads = if self.parallel { rayon::current_num_threads().max(1) } else { 1 };
+        let threads = match (&self.pool, self.parallel) {
+            (Some(pool), _) => pool.current_num_threads(),
+            (None, true) => rayon::current_num_threads(),
+            (None, false) => 1,
+        };
         let num_runs = (threads * RUNS_PER_THREAD).min(par::MAX_RUNS);
         let run = self.slots.len().div_ceil(num_runs).max(4);
         let finished = &mut self.finished;

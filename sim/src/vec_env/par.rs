@@ -17,15 +17,18 @@ use std::time::{Duration, Instant};
 /// Most runs one call takes (the caller sizes its runs to fit).
 pub const MAX_RUNS: usize = 64;
 
-/// How long a thread spins for another before it yields its core, and how long it then yields
-/// before it sleeps between checks (a run takes tens of µs; past these the other thread has
-/// more likely lost its core, as when the roles of a 2-core host share it, or the serial step
-/// waits on the caller's hook).
+/// A waiting thread spins until [`SPIN`] has passed, then yields its core until [`YIELD`] has
+/// passed, then sleeps between checks, for [`NAP`] at first and for [`LONG_NAP`] once
+/// [`DROWSY`] has passed. A run takes tens of µs; a wait longer than that means the other
+/// thread has more likely lost its core (as when the roles of a 2-core host share it) or the
+/// serial step waits on the caller's hook (the actor's waits for new scenes).
 const SPIN: Duration = Duration::from_micros(200);
 const YIELD: Duration = Duration::from_millis(2);
+const DROWSY: Duration = Duration::from_millis(20);
 const NAP: Duration = Duration::from_micros(100);
+const LONG_NAP: Duration = Duration::from_millis(1);
 
-/// Wait until `done()`: spin, then yield, then nap.
+/// Wait until `done()`: spin, then yield, then nap (see [`SPIN`]).
 fn wait_for(done: impl Fn() -> bool) {
     let t0 = Instant::now();
     while !done() {
@@ -35,7 +38,7 @@ fn wait_for(done: impl Fn() -> bool) {
         } else if waited < YIELD {
             std::thread::yield_now();
         } else {
-            std::thread::sleep(NAP);
+            std::thread::sleep(if waited < DROWSY { NAP } else { LONG_NAP });
         }
     }
 }
@@ -86,6 +89,10 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 /// Apply `phase1` to every run of `runs` (at most [`MAX_RUNS`]), then `between` to all of them
 /// in order on the calling thread, then `phase2` to those that `wants_phase2`: in parallel
 /// each where `parallel`, else all on this thread.
+///
+/// The closures must not use the rayon pool, nor wait on work queued to it: while `between`
+/// runs, the pool's other threads are all busy waiting for it, and a thread that waits inside
+/// rayon may take up one of those waits itself and never return.
 pub fn two_phase<T, I>(
     parallel: bool,
     runs: I,
@@ -165,6 +172,7 @@ pub fn two_phase<T, I>(
         work1(false);
         // Every run is taken now: wait for the helpers' last ones.
         let taken = lock(&source).taken;
+        debug_assert_eq!(taken, n, "the runs' iterator yields as many as its length");
         wait_for(|| done1.load(Ordering::Acquire) >= taken);
         {
             let mut b = lock(&board);
