@@ -53,13 +53,24 @@ struct Board<T> {
     taken: usize,
 }
 
-/// The phase-1 source: runs not yet taken, numbered.
+/// The phase-1 source: runs not yet taken (numbered lo..hi).
 struct Source<I> {
     runs: I,
-    next_front: usize,
-    next_back: usize,
+    lo: usize,
+    hi: usize,
     taken: usize,
     drained: bool,
+}
+
+/// The next number of lo..hi from the front or the back (the range must not be empty).
+fn claim(lo: &mut usize, hi: &mut usize, back: bool) -> usize {
+    if back {
+        *hi -= 1;
+        *hi
+    } else {
+        *lo += 1;
+        *lo - 1
+    }
 }
 
 /// Counts a run as done when dropped, so that a panicking run cannot leave another thread
@@ -107,7 +118,7 @@ pub fn two_phase<T, I>(
     let n = runs.len();
     assert!(n <= MAX_RUNS, "{n} runs: at most {MAX_RUNS}");
     let board = Mutex::new(Board { runs: std::array::from_fn(|_| None), lo: 0, hi: 0, taken: 0 });
-    let source = Mutex::new(Source { runs, next_front: 0, next_back: n, taken: 0, drained: false });
+    let source = Mutex::new(Source { runs, lo: 0, hi: n, taken: 0, drained: false });
     let (done1, done2) = (AtomicUsize::new(0), AtomicUsize::new(0));
     let posted = AtomicBool::new(false);
     let helpers = if parallel { rayon::current_num_threads().saturating_sub(1) } else { 0 };
@@ -124,14 +135,8 @@ pub fn two_phase<T, I>(
             return None;
         };
         s.taken += 1;
-        let k = if back {
-            s.next_back -= 1;
-            s.next_back
-        } else {
-            s.next_front += 1;
-            s.next_front - 1
-        };
-        Some((k, run))
+        let s = &mut *s;
+        Some((claim(&mut s.lo, &mut s.hi, back), run))
     };
     let work1 = |back: bool| {
         while let Some((k, mut run)) = take1(back) {
@@ -147,13 +152,8 @@ pub fn two_phase<T, I>(
             if b.lo >= b.hi {
                 return None;
             }
-            let k = if back {
-                b.hi -= 1;
-                b.hi
-            } else {
-                b.lo += 1;
-                b.lo - 1
-            };
+            let b = &mut *b;
+            let k = claim(&mut b.lo, &mut b.hi, back);
             if b.runs[k].as_ref().is_some_and(&wants_phase2) {
                 b.taken += 1;
                 return b.runs[k].take().map(|run| (k, run));
