@@ -160,6 +160,17 @@ impl Grid {
         (cx(b[0]), cy(b[1]), cx(b[2]), cy(b[3]))
     }
 
+    /// The item index range of each grid row's cells that the square of half side `r` around
+    /// (x, y) covers (a row's cells are contiguous in the compressed-row layout), row by row.
+    #[inline]
+    pub fn row_spans(&self, x: f32, y: f32, r: f32) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        let (x0, y0, x1, y1) = self.cell_range(&[x - r, y - r, x + r, y + r]);
+        (y0..=y1).map(move |cy| {
+            let row = cy * self.nx;
+            self.start[row + x0] as usize..self.start[row + x1 + 1] as usize
+        })
+    }
+
     #[inline]
     pub fn cell(&self, cx: usize, cy: usize) -> &[u32] {
         let c = cy * self.nx + cx;

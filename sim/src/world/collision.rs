@@ -223,16 +223,12 @@ pub fn outside_drivable_cached(map: &RoadMap, p: [f32; 2], cache: &mut LaneCache
 
 /// A radius, at most `upto`, within which no lane-centreline point lies around `p`.
 fn lane_free_radius(map: &RoadMap, p: [f32; 2], upto: f32) -> f32 {
-    let g = &map.lane_grid;
     // Segments are binned by centre and at most MAX_SEGMENT_LEN_M long: the cells within
     // `upto` + half that of p hold every segment that comes within `upto`.
     let reach = upto + 0.5 * crate::map::MAX_SEGMENT_LEN_M;
-    let (x0, y0, x1, y1) = g.cell_range(&[p[0] - reach, p[1] - reach, p[0] + reach, p[1] + reach]);
     let mut best = None;
-    for cy in y0..=y1 {
-        let row = cy * g.nx;
-        let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
-        nearest_on(&map.lane_grid_ends[lo..hi], p, &mut best);
+    for span in map.lane_grid.row_spans(p[0], p[1], reach) {
+        nearest_on(&map.lane_grid_ends[span], p, &mut best);
     }
     best.map_or(upto, |(d2, _): (f32, _)| d2.sqrt().min(upto))
 }
@@ -248,15 +244,11 @@ fn beyond_nearest_lane(map: &RoadMap, p: [f32; 2], d2: f32, q: [f32; 2]) -> bool
 /// fit).
 fn gather_lanes(map: &RoadMap, p: [f32; 2], radius: f32, cache: &mut LaneCache) {
     cache.ends.clear();
-    let g = &map.lane_grid;
     // Segments are binned by centre and at most MAX_SEGMENT_LEN_M long.
     let reach = radius + 0.5 * crate::map::MAX_SEGMENT_LEN_M;
     let r2 = radius * radius;
-    let (x0, y0, x1, y1) = g.cell_range(&[p[0] - reach, p[1] - reach, p[0] + reach, p[1] + reach]);
-    for cy in y0..=y1 {
-        let row = cy * g.nx;
-        let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
-        for &e in &map.lane_grid_ends[lo..hi] {
+    for span in map.lane_grid.row_spans(p[0], p[1], reach) {
+        for &e in &map.lane_grid_ends[span] {
             let q = closest_point_on_segment(p, [e[0], e[1]], [e[2], e[3]]);
             if (q[0] - p[0]) * (q[0] - p[0]) + (q[1] - p[1]) * (q[1] - p[1]) <= r2 {
                 if cache.ends.len() == cache.ends.capacity() {

@@ -377,14 +377,9 @@ impl World {
             acc = acc.wrapping_add(o.frame(j, crate::scene::EPISODE_START_STEP).x.to_bits());
         }
         let map = &init.scene.map;
-        let g = &map.segment_grid;
-        let r = crate::config::ObsLayout::RADIUS_M + super::obs::ROAD_CACHE_MARGIN_M;
-        let (px, py) = (init.ego.x, init.ego.y);
-        let (x0, y0, x1, y1) = g.cell_range(&[px - r, py - r, px + r, py + r]);
-        for cy in y0..=y1 {
-            let row = cy * g.nx;
-            let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
-            for rec in map.segment_grid_records[lo..hi].iter().step_by(2) {
+        let r = super::obs::FULL_GATHER_RADIUS_M;
+        for span in map.segment_grid.row_spans(init.ego.x, init.ego.y, r) {
+            for rec in map.segment_grid_records[span].iter().step_by(2) {
                 acc = acc.wrapping_add(rec.id_kind);
             }
         }

@@ -29,6 +29,10 @@ pub const WIDTH_NORM: f32 = 5.0;
 /// the cache.
 pub const ROAD_CACHE_MARGIN_M: f32 = 7.0;
 
+/// The radius of a road cache gathered with nothing known: every segment that can be among
+/// the R nearest within 50 m of a point within the margin.
+pub const FULL_GATHER_RADIUS_M: f32 = ObsLayout::RADIUS_M + ROAD_CACHE_MARGIN_M;
+
 /// A cached road segment beside its centre: direction, scaled half length, index and type (the
 /// map's [`crate::map::SegmentRecord`] less the centre, which the cache keeps in columns).
 #[derive(Clone, Copy, Debug, Default)]
@@ -229,7 +233,7 @@ fn refresh_road_cache(
         map.segments.len()
     );
     let margin = ROAD_CACHE_MARGIN_M;
-    let full = ObsLayout::RADIUS_M + margin;
+    let full = FULL_GATHER_RADIUS_M;
     let known = c.valid && c.num_roads == num_roads && num_roads > 0 && c.last_cut.is_finite();
     if known {
         let moved = (px - c.last_xy[0]).hypot(py - c.last_xy[1]);
@@ -259,14 +263,9 @@ fn refresh_road_cache(
 /// Every road segment whose centre lies within `radius` of (px, py), in grid order.
 fn gather_segments(c: &mut RoadCache, map: &crate::map::RoadMap, px: f32, py: f32, radius: f32) {
     let r2 = radius * radius;
-    let g = &map.segment_grid;
-    let (x0, y0, x1, y1) = g.cell_range(&[px - radius, py - radius, px + radius, py + radius]);
     c.clear();
-    for cy in y0..=y1 {
-        let row = cy * g.nx;
-        let (lo, hi) = (g.start[row + x0] as usize, g.start[row + x1 + 1] as usize);
-        // Cells x0..=x1 of a row are contiguous in the compressed-row layout.
-        for r in &map.segment_grid_records[lo..hi] {
+    for span in map.segment_grid.row_spans(px, py, radius) {
+        for r in &map.segment_grid_records[span] {
             let (dx, dy) = (r.cx - px, r.cy - py);
             if dx * dx + dy * dy <= r2 {
                 c.push(r);
