@@ -275,6 +275,8 @@ pub struct VecEnv {
     stepped: Vec<u32>,
     /// `[E]`: the next episode of each ended env, from the hook, until it is started.
     pending: Vec<Option<EpisodeStart>>,
+    /// The order of the next parallel step's runs.
+    order: par::Serpentine,
 }
 
 /// A VecEnv construction error.
@@ -331,6 +333,7 @@ impl VecEnv {
             ended: vec![0; num_envs],
             stepped: vec![0; num_envs],
             pending: (0..num_envs).map(|_| None).collect(),
+            order: par::Serpentine::default(),
         };
         for (slot, obs) in v.slots.iter_mut().zip(v.obs.chunks_mut(agents_per_env * d)) {
             slot.observe(obs, &cfg);
@@ -476,7 +479,7 @@ impl VecEnv {
         };
         let num_runs = (threads * RUNS_PER_THREAD).min(par::MAX_RUNS);
         let run = self.slots.len().div_ceil(num_runs).max(4);
-        let finished = &mut self.finished;
+        let (finished, order) = (&mut self.finished, &mut self.order);
         let runs = self
             .slots
             .chunks_mut(run)
@@ -580,7 +583,7 @@ impl VecEnv {
             }
         };
         let parallel = self.parallel;
-        let step = || par::two_phase(parallel, runs, step_run, collect, wants_start, start_run);
+        let step = || par::two_phase(parallel, order, runs, step_run, collect, wants_start, start_run);
         match &self.pool {
             Some(pool) => pool.install(step),
             None => step(),

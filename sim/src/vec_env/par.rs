@@ -1,14 +1,16 @@
 //! The parallel step of [`super::VecEnv`]: two phases over runs of envs with a serial step
 //! between them, on the current rayon pool, allocating nothing.
 //!
-//! The calling thread takes runs from the front and the pool's other threads from the back, so
-//! that with two threads each env stays on the same core from step to step (its data stays in
-//! that core's cache) while the meeting point follows the load. The calling thread never waits
-//! for a helper to start: with none awake it takes every run itself. It waits only for the runs
-//! a helper took, spinning first. Between the phases the helpers spin too, so that they are
-//! awake for the second. (rayon's own fork-join puts a waiting thread to sleep, and on a VM the
-//! wake-up measured 15–60 µs, a large part of a step of 256 envs.) `rayon::join` keeps its job
-//! on the stack, and the runs live in an array here.
+//! The calling thread takes runs from the front of a queue and the pool's other threads from
+//! the back, so that with two threads each env stays on the same core from step to step (its
+//! data stays in that core's cache) while the meeting point follows the load. The queue's
+//! order is turned around after each step ([`Serpentine`]), so that each thread starts with the
+//! envs whose data it touched last. The calling thread never waits for a helper to start: with
+//! none awake it takes every run itself. It waits only for the runs a helper took, spinning
+//! first. Between the phases the helpers spin too, so that they are awake for the second.
+//! (rayon's own fork-join puts a waiting thread to sleep, and on a VM the wake-up measured
+//! 15–60 µs, a large part of a step of 256 envs.) `rayon::join` keeps its job on the stack, and
+//! the runs live in an array here.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Mutex, PoisonError};
@@ -46,20 +48,67 @@ fn wait_for(done: impl Fn() -> bool) {
 /// The runs between and during the phases.
 struct Board<T> {
     runs: [Option<T>; MAX_RUNS],
-    /// Phase 2: runs lo..hi are still to be claimed.
+    /// Each phase's queue (phase 2's is empty until the serial step, so that a helper back for
+    /// more of phase 1 finds nothing).
+    queues: [Queue; 2],
+}
+
+/// Queue positions lo..hi are still to be claimed; `taken` runs have been taken off it.
+#[derive(Clone, Copy, Debug)]
+struct Queue {
     lo: usize,
     hi: usize,
-    /// Phase 2: runs claimed so far.
     taken: usize,
 }
 
-/// The phase-1 source: runs not yet taken (numbered lo..hi).
-struct Source<I> {
-    runs: I,
-    lo: usize,
-    hi: usize,
-    taken: usize,
-    drained: bool,
+impl Queue {
+    /// The next position from the front or the back, if any.
+    fn claim(&mut self, back: bool) -> Option<usize> {
+        (self.lo < self.hi).then(|| claim(&mut self.lo, &mut self.hi, back))
+    }
+}
+
+/// The order in which phase 1 visits the runs, turned around after each step: position p of
+/// the queue (the calling thread takes from the front, the helpers from the back) is run
+/// `offset ± p` (mod n).
+///
+/// A step reads the data of every env, more than the cores' caches hold, so in a fixed cyclic
+/// order each env's data has been evicted by the time it comes round again. Turned around, each
+/// thread starts with the envs it stepped last, whose data is still in its cache, and ends
+/// with the ones it stepped first; the split between the threads stays where it was, so each
+/// env stays on the same core.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Serpentine {
+    num_runs: usize,
+    offset: usize,
+    reversed: bool,
+}
+
+impl Serpentine {
+    /// The run at queue position `p` (< the number of runs).
+    fn run_at(&self, p: usize) -> usize {
+        let n = self.num_runs;
+        if self.reversed { (self.offset + n - p) % n } else { (self.offset + p) % n }
+    }
+
+    /// Start over in plain order when the number of runs changes.
+    fn fit(&mut self, num_runs: usize) {
+        if self.num_runs != num_runs {
+            *self = Serpentine { num_runs, offset: 0, reversed: false };
+        }
+    }
+
+    /// The order for the next step, after one whose first `m` positions were taken from the
+    /// front: the front then starts with the front's last run and walks back through its runs,
+    /// and the back likewise (new position p is old position m − 1 − p, mod n).
+    fn turn(&mut self, m: usize) {
+        let n = self.num_runs;
+        if n == 0 {
+            return;
+        }
+        self.offset = self.run_at((m + n - 1) % n);
+        self.reversed = !self.reversed;
+    }
 }
 
 /// The next number of lo..hi from the front or the back (the range must not be empty).
@@ -97,15 +146,17 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
-/// Apply `phase1` to every run of `runs` (at most [`MAX_RUNS`]), then `between` to all of them
-/// in order on the calling thread, then `phase2` to those that `wants_phase2`: in parallel
-/// each where `parallel`, else all on this thread.
+/// Apply `phase1` to every run of `runs` (at most [`MAX_RUNS`]), in the order `order` gives
+/// (turned for the next call), then `between` to all of them in order on the calling thread,
+/// then `phase2` to those that `wants_phase2`: in parallel each where `parallel`, else all on
+/// this thread.
 ///
 /// The closures must not use the rayon pool, nor wait on work queued to it: while `between`
 /// runs, the pool's other threads are all busy waiting for it, and a thread that waits inside
 /// rayon may take up one of those waits itself and never return.
 pub fn two_phase<T, I>(
     parallel: bool,
+    order: &mut Serpentine,
     runs: I,
     phase1: impl Fn(&mut T) + Sync,
     between: impl FnOnce(&mut [Option<T>]) + Send,
@@ -113,30 +164,31 @@ pub fn two_phase<T, I>(
     phase2: impl Fn(&mut T) + Sync,
 ) where
     T: Send,
-    I: DoubleEndedIterator<Item = T> + ExactSizeIterator + Send,
+    I: ExactSizeIterator<Item = T>,
 {
     let n = runs.len();
     assert!(n <= MAX_RUNS, "{n} runs: at most {MAX_RUNS}");
-    let board = Mutex::new(Board { runs: std::array::from_fn(|_| None), lo: 0, hi: 0, taken: 0 });
-    let source = Mutex::new(Source { runs, lo: 0, hi: n, taken: 0, drained: false });
+    let mut all: [Option<T>; MAX_RUNS] = std::array::from_fn(|_| None);
+    let mut count = 0;
+    for (slot, run) in all.iter_mut().zip(runs) {
+        *slot = Some(run);
+        count += 1;
+    }
+    assert_eq!(count, n, "the runs' iterator yields as many as its length");
+    order.fit(n);
+    let ord = *order;
+    let board =
+        Mutex::new(Board { runs: all, queues: [Queue { lo: 0, hi: n, taken: 0 }, Queue { lo: 0, hi: 0, taken: 0 }] });
     let (done1, done2) = (AtomicUsize::new(0), AtomicUsize::new(0));
     let posted = AtomicBool::new(false);
     let helpers = if parallel { rayon::current_num_threads().saturating_sub(1) } else { 0 };
 
-    // Phase 1: numbered runs from the source, back onto the board once processed.
+    // Phase 1: runs claimed off the board in `ord`'s order and put back.
     let take1 = |back: bool| {
-        let mut s = lock(&source);
-        if s.drained {
-            return None;
-        }
-        let run = if back { s.runs.next_back() } else { s.runs.next() };
-        let Some(run) = run else {
-            s.drained = true;
-            return None;
-        };
-        s.taken += 1;
-        let s = &mut *s;
-        Some((claim(&mut s.lo, &mut s.hi, back), run))
+        let mut b = lock(&board);
+        let k = ord.run_at(b.queues[0].claim(back)?);
+        b.queues[0].taken += 1;
+        b.runs[k].take().map(|run| (k, run))
     };
     let work1 = |back: bool| {
         while let Some((k, mut run)) = take1(back) {
@@ -149,13 +201,9 @@ pub fn two_phase<T, I>(
     let take2 = |back: bool| {
         let mut b = lock(&board);
         loop {
-            if b.lo >= b.hi {
-                return None;
-            }
-            let b = &mut *b;
-            let k = claim(&mut b.lo, &mut b.hi, back);
+            let k = b.queues[1].claim(back)?;
             if b.runs[k].as_ref().is_some_and(&wants_phase2) {
-                b.taken += 1;
+                b.queues[1].taken += 1;
                 return b.runs[k].take().map(|run| (k, run));
             }
         }
@@ -171,29 +219,27 @@ pub fn two_phase<T, I>(
         let release = SetOnDrop(&posted);
         work1(false);
         // Every run is taken now: wait for the helpers' last ones.
-        let taken = lock(&source).taken;
-        debug_assert_eq!(taken, n, "the runs' iterator yields as many as its length");
+        let Queue { taken, lo: front, .. } = lock(&board).queues[0];
+        debug_assert_eq!(taken, n, "every run was taken");
         wait_for(|| done1.load(Ordering::Acquire) >= taken);
         {
             let mut b = lock(&board);
             between(&mut b.runs[..n]);
-            (b.lo, b.hi) = (0, n);
+            b.queues[1] = Queue { lo: 0, hi: n, taken: 0 };
         }
         drop(release);
         work2(false);
-        let taken = lock(&board).taken;
+        let taken = lock(&board).queues[1].taken;
         wait_for(|| done2.load(Ordering::Acquire) >= taken);
+        front
     };
     let helper = || {
         work1(true);
         wait_for(|| posted.load(Ordering::Acquire));
         work2(true);
     };
-    if helpers == 0 {
-        caller();
-    } else {
-        rayon::join(caller, || help(helpers, &helper));
-    }
+    let front = if helpers == 0 { caller() } else { rayon::join(caller, || help(helpers, &helper)).0 };
+    order.turn(front);
 }
 
 /// Run `helper` on `k` threads: this one, and k − 1 more forked off.
@@ -207,52 +253,91 @@ fn help(k: usize, helper: &(impl Fn() + Sync)) {
 
 #[cfg(test)]
 mod tests {
-    use super::{MAX_RUNS, two_phase};
+    use super::{MAX_RUNS, Serpentine, two_phase};
     use std::sync::atomic::{AtomicU32, Ordering};
 
     fn pool(threads: usize) -> rayon::ThreadPool {
         rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap()
     }
 
-    /// Every run goes through phase 1 once, the serial step sees them all in order after it,
-    /// and phase 2 visits exactly the ones that want it, after the serial step.
+    /// Every run goes through phase 1 once per call, the serial step sees them all in order
+    /// after it, and phase 2 visits exactly the ones that want it, after the serial step; with
+    /// the order carried from call to call (and the number of runs changing).
     #[test]
     fn each_run_goes_through_both_phases_once() {
+        const CALLS: u32 = 3;
         for threads in 1..=4 {
             let pool = pool(threads);
+            let mut order = Serpentine::default();
             for n in [0usize, 1, 2, 3, 17, MAX_RUNS] {
-                // (index, phase-1 count, saw serial step, phase-2 count)
-                let mut runs: Vec<(usize, u32, bool, u32)> = (0..n).map(|i| (i, 0, false, 0)).collect();
+                // (index, phase-1 count, serial steps seen, phase-2 count)
+                let mut runs: Vec<(usize, u32, u32, u32)> = (0..n).map(|i| (i, 0, 0, 0)).collect();
                 let serial_calls = AtomicU32::new(0);
-                pool.install(|| {
-                    two_phase(
-                        true,
-                        runs.iter_mut(),
-                        |r| {
-                            // Uneven work, so that the threads meet at different points.
-                            std::hint::black_box((0..(r.0 % 7) * 1000).sum::<usize>());
-                            r.1 += 1;
-                        },
-                        |all| {
-                            serial_calls.fetch_add(1, Ordering::Relaxed);
-                            for (i, r) in all.iter_mut().enumerate() {
-                                let r = r.as_mut().expect("every run is back for the serial step");
-                                assert_eq!((r.0, r.1), (i, 1), "in order, after phase 1");
-                                r.2 = true;
-                            }
-                        },
-                        |r| r.0 % 3 == 0,
-                        |r| {
-                            assert!(r.2, "phase 2 after the serial step");
-                            r.3 += 1;
-                        },
-                    )
-                });
-                assert_eq!(serial_calls.load(Ordering::Relaxed), 1);
+                for call in 1..=CALLS {
+                    pool.install(|| {
+                        two_phase(
+                            true,
+                            &mut order,
+                            runs.iter_mut(),
+                            |r| {
+                                // Uneven work, so that the threads meet at different points.
+                                std::hint::black_box((0..(r.0 % 7) * 1000).sum::<usize>());
+                                r.1 += 1;
+                            },
+                            |all| {
+                                serial_calls.fetch_add(1, Ordering::Relaxed);
+                                for (i, r) in all.iter_mut().enumerate() {
+                                    let r = r.as_mut().expect("every run is back for the serial step");
+                                    assert_eq!((r.0, r.1), (i, call), "in order, after phase 1");
+                                    r.2 += 1;
+                                }
+                            },
+                            |r| r.0 % 3 == 0,
+                            |r| {
+                                assert_eq!(r.2, call, "phase 2 after the serial step");
+                                r.3 += 1;
+                            },
+                        )
+                    });
+                }
+                assert_eq!(serial_calls.load(Ordering::Relaxed), CALLS);
                 for r in &runs {
-                    assert_eq!((r.1, r.2, r.3), (1, true, (r.0 % 3 == 0) as u32), "{threads} threads, {n} runs: {r:?}");
+                    let want = (CALLS, CALLS, CALLS * (r.0 % 3 == 0) as u32);
+                    assert_eq!((r.1, r.2, r.3), want, "{threads} threads, {n} runs: {r:?}");
                 }
             }
+        }
+    }
+
+    /// The order is a permutation, and after a turn each end of the queue starts with the run
+    /// that end took last: the front with old position m − 1, the back with old position m.
+    #[test]
+    fn a_turn_starts_each_end_where_it_stopped() {
+        for n in [1usize, 2, 3, 8, 17, MAX_RUNS] {
+            let mut order = Serpentine::default();
+            order.fit(n);
+            let mut seen = 0u64;
+            for m in [n, 0, 1, n / 2, n.saturating_sub(1), n / 3, n] {
+                let before: Vec<usize> = (0..n).map(|p| order.run_at(p)).collect();
+                let mut sorted = before.clone();
+                sorted.sort_unstable();
+                assert_eq!(sorted, (0..n).collect::<Vec<_>>(), "a permutation of the runs");
+                order.turn(m);
+                let after: Vec<usize> = (0..n).map(|p| order.run_at(p)).collect();
+                for (p, &k) in after.iter().enumerate() {
+                    assert_eq!(k, before[(m + 2 * n - 1 - p) % n], "{n} runs, {m} from the front, position {p}");
+                }
+                if m > 0 {
+                    assert_eq!(after[0], before[m - 1], "the front resumes where it stopped");
+                }
+                if m < n {
+                    assert_eq!(after[n - 1], before[m], "the back resumes where it stopped");
+                }
+                seen |= 1 << (order.reversed as u64);
+            }
+            assert_eq!(seen, 0b11, "the order alternates");
+            order.fit(n + 1);
+            assert_eq!((0..=n).map(|p| order.run_at(p)).collect::<Vec<_>>(), (0..=n).collect::<Vec<_>>());
         }
     }
 
@@ -267,6 +352,7 @@ mod tests {
                     pool.install(|| {
                         two_phase(
                             true,
+                            &mut Serpentine::default(),
                             runs.iter_mut(),
                             |r| assert!(!(phase == 1 && **r == bad), "phase 1 fails"),
                             |_| assert!(phase != 0, "the serial step fails"),
