@@ -68,6 +68,15 @@ struct Run<'a> {
 /// envs in order, touching the next one's data ahead), at most [`par::MAX_RUNS`] in all.
 const RUNS_PER_THREAD: usize = 16;
 
+/// About how many envs' data a core's cache still holds from the last step. The run order
+/// turns around each step ([`par::Serpentine`]), so a thread first steps the envs it stepped
+/// last, whose data is still cached; it touches ahead ([`Slot::touch`]) only once past about
+/// this many, where the data has been evicted. Measured here (2 MiB of L2 a core, default
+/// observation): touching ahead for only a thread's last quarter of 128 envs was 1.03–1.05×
+/// faster than touching for all of them, which in turn was 1.03× faster than for none; the
+/// other presets and one thread were no slower.
+const CACHED_ENVS_PER_THREAD: usize = 96;
+
 /// One env slot: the world, scratch and per-episode bookkeeping.
 #[derive(Debug)]
 struct Slot {
@@ -522,11 +531,16 @@ impl VecEnv {
                     pending,
                 },
             );
-        // Phase 1: step each env of the run, touching the next env's data while it steps one (see
-        // `Slot::touch`), and sum up the episodes that ended.
-        let step_run = |r: &mut Run<'_>| {
+        // Phase 1: step each env of the run, touching the next env's data while it steps one
+        // once the thread is past the envs still cached (see `Slot::touch`,
+        // `CACHED_ENVS_PER_THREAD`), and sum up the episodes that ended.
+        // Runs a thread steps before it touches ahead.
+        let touch_from = CACHED_ENVS_PER_THREAD / run;
+        let step_run = |r: &mut Run<'_>, depth: usize| {
             for i in 0..r.slots.len() {
-                if let Some(next) = r.slots.get(i + 1) {
+                if depth >= touch_from
+                    && let Some(next) = r.slots.get(i + 1)
+                {
                     std::hint::black_box(next.touch());
                 }
                 let slot = &mut r.slots[i];

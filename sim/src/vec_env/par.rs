@@ -147,7 +147,8 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 }
 
 /// Apply `phase1` to every run of `runs` (at most [`MAX_RUNS`]), in the order `order` gives
-/// (turned for the next call), then `between` to all of them in order on the calling thread,
+/// (turned for the next call) and with the number of runs the same thread took before it in
+/// this call, then `between` to all of them in order on the calling thread,
 /// then `phase2` to those that `wants_phase2`: in parallel each where `parallel`, else all on
 /// this thread.
 ///
@@ -158,7 +159,7 @@ pub fn two_phase<T, I>(
     parallel: bool,
     order: &mut Serpentine,
     runs: I,
-    phase1: impl Fn(&mut T) + Sync,
+    phase1: impl Fn(&mut T, usize) + Sync,
     between: impl FnOnce(&mut [Option<T>]) + Send,
     wants_phase2: impl Fn(&T) -> bool + Sync,
     phase2: impl Fn(&mut T) + Sync,
@@ -191,9 +192,11 @@ pub fn two_phase<T, I>(
         b.runs[k].take().map(|run| (k, run))
     };
     let work1 = |back: bool| {
+        let mut depth = 0;
         while let Some((k, mut run)) = take1(back) {
             let _done = DoneOnDrop(&done1);
-            phase1(&mut run);
+            phase1(&mut run, depth);
+            depth += 1;
             lock(&board).runs[k] = Some(run);
         }
     };
@@ -270,8 +273,8 @@ mod tests {
             let pool = pool(threads);
             let mut order = Serpentine::default();
             for n in [0usize, 1, 2, 3, 17, MAX_RUNS] {
-                // (index, phase-1 count, serial steps seen, phase-2 count)
-                let mut runs: Vec<(usize, u32, u32, u32)> = (0..n).map(|i| (i, 0, 0, 0)).collect();
+                // (index, phase-1 count, serial steps seen, phase-2 count, depth)
+                let mut runs: Vec<(usize, u32, u32, u32, usize)> = (0..n).map(|i| (i, 0, 0, 0, 0)).collect();
                 let serial_calls = AtomicU32::new(0);
                 for call in 1..=CALLS {
                     pool.install(|| {
@@ -279,13 +282,23 @@ mod tests {
                             true,
                             &mut order,
                             runs.iter_mut(),
-                            |r| {
+                            |r, depth| {
                                 // Uneven work, so that the threads meet at different points.
                                 std::hint::black_box((0..(r.0 % 7) * 1000).sum::<usize>());
                                 r.1 += 1;
+                                r.4 = depth;
                             },
                             |all| {
                                 serial_calls.fetch_add(1, Ordering::Relaxed);
+                                // Each thread numbers its runs 0, 1, 2, …: at most one run per
+                                // thread at each depth, and fewer at each depth than the last.
+                                let mut at_depth = [0usize; MAX_RUNS + 1];
+                                for r in all.iter().flatten() {
+                                    at_depth[r.4] += 1;
+                                }
+                                assert!(at_depth.iter().all(|&c| c <= threads), "{at_depth:?}");
+                                assert!(at_depth.windows(2).all(|w| w[0] >= w[1]), "{at_depth:?}");
+                                assert_eq!(at_depth.iter().sum::<usize>(), n);
                                 for (i, r) in all.iter_mut().enumerate() {
                                     let r = r.as_mut().expect("every run is back for the serial step");
                                     assert_eq!((r.0, r.1), (i, call), "in order, after phase 1");
@@ -354,7 +367,7 @@ mod tests {
                             true,
                             &mut Serpentine::default(),
                             runs.iter_mut(),
-                            |r| assert!(!(phase == 1 && **r == bad), "phase 1 fails"),
+                            |r, _| assert!(!(phase == 1 && **r == bad), "phase 1 fails"),
                             |_| assert!(phase != 0, "the serial step fails"),
                             |_| true,
                             |r| assert!(!(phase == 2 && **r == bad), "phase 2 fails"),
