@@ -148,9 +148,9 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 
 /// Apply `phase1` to every run of `runs` (at most [`MAX_RUNS`]), in the order `order` gives
 /// (turned for the next call) and with the number of runs the same thread took before it in
-/// this call, then `between` to all of them in order on the calling thread,
-/// then `phase2` to those that `wants_phase2`: in parallel each where `parallel`, else all on
-/// this thread.
+/// this call, then `between` to all of them in order on the calling thread, then `phase2` (in
+/// the same order) to those that `wants_phase2`: in parallel each where `parallel`, else all
+/// on this thread.
 ///
 /// The closures must not use the rayon pool, nor wait on work queued to it: while `between`
 /// runs, the pool's other threads are all busy waiting for it, and a thread that waits inside
@@ -200,11 +200,12 @@ pub fn two_phase<T, I>(
             lock(&board).runs[k] = Some(run);
         }
     };
-    // Phase 2: runs claimed off the board and put back.
+    // Phase 2: runs claimed off the board in the same order and put back, so that each thread
+    // starts the new episodes of about the envs it stepped (whose data its cache holds).
     let take2 = |back: bool| {
         let mut b = lock(&board);
         loop {
-            let k = b.queues[1].claim(back)?;
+            let k = ord.run_at(b.queues[1].claim(back)?);
             if b.runs[k].as_ref().is_some_and(&wants_phase2) {
                 b.queues[1].taken += 1;
                 return b.runs[k].take().map(|run| (k, run));
