@@ -532,9 +532,8 @@ impl VecEnv {
                 },
             );
         // Phase 1: step each env of the run, touching the next env's data while it steps one
-        // once the thread is past the envs still cached (see `Slot::touch`,
-        // `CACHED_ENVS_PER_THREAD`), and sum up the episodes that ended.
-        // Runs a thread steps before it touches ahead.
+        // once the thread is past the envs still cached (its first `touch_from` runs; see
+        // `Slot::touch`, `CACHED_ENVS_PER_THREAD`), and sum up the episodes that ended.
         let touch_from = CACHED_ENVS_PER_THREAD / run;
         let step_run = |r: &mut Run<'_>, depth: usize| {
             for i in 0..r.slots.len() {

@@ -64,7 +64,15 @@ struct Queue {
 impl Queue {
     /// The next position from the front or the back, if any.
     fn claim(&mut self, back: bool) -> Option<usize> {
-        (self.lo < self.hi).then(|| claim(&mut self.lo, &mut self.hi, back))
+        if self.lo >= self.hi {
+            None
+        } else if back {
+            self.hi -= 1;
+            Some(self.hi)
+        } else {
+            self.lo += 1;
+            Some(self.lo - 1)
+        }
     }
 }
 
@@ -108,17 +116,6 @@ impl Serpentine {
         }
         self.offset = self.run_at((m + n - 1) % n);
         self.reversed = !self.reversed;
-    }
-}
-
-/// The next number of lo..hi from the front or the back (the range must not be empty).
-fn claim(lo: &mut usize, hi: &mut usize, back: bool) -> usize {
-    if back {
-        *hi -= 1;
-        *hi
-    } else {
-        *lo += 1;
-        *lo - 1
     }
 }
 
@@ -292,7 +289,8 @@ mod tests {
                             |all| {
                                 serial_calls.fetch_add(1, Ordering::Relaxed);
                                 // Each thread numbers its runs 0, 1, 2, …: at most one run per
-                                // thread at each depth, and fewer at each depth than the last.
+                                // thread at each depth, and no more at a depth than at the one
+                                // before.
                                 let mut at_depth = [0usize; MAX_RUNS + 1];
                                 for r in all.iter().flatten() {
                                     at_depth[r.4] += 1;
