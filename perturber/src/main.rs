@@ -209,26 +209,35 @@ async fn run(args: Args) -> Result<()> {
                     },
                     _ = tick.tick() => {}
                 }
-                let stats = core.lock().unwrap_or_else(|p| p.into_inner()).take_stats();
+                let taken = core.lock().unwrap_or_else(|p| p.into_inner()).take_stats();
                 let worker_id = current_id.load(std::sync::atomic::Ordering::SeqCst);
-                let req = v1::PushBufferRequest { worker_id, candidates: candidates.clone(), stats: Some(stats) };
+                let req = v1::PushBufferRequest {
+                    worker_id,
+                    candidates: candidates.clone(),
+                    stats: Some(taken.stats.clone()),
+                };
                 match c.push_buffer(req).await {
                     Ok(r) => core.lock().unwrap_or_else(|p| p.into_inner()).set_run_env_steps(r.get_ref().env_steps),
-                    // The coordinator was unreachable or busy: keep the newest
-                    // MAX_UNSENT_CANDIDATES for the next push (the window's stats are not resent;
-                    // after a deadline the push may have landed, so B can get a duplicate).
-                    Err(e) if is_transient(e.code()) => {
-                        let drop = candidates.len().saturating_sub(MAX_UNSENT_CANDIDATES);
-                        candidates.drain(..drop);
-                        tracing::warn!(
-                            "push_buffer: {e}; {} buffer candidates kept for the next push",
-                            candidates.len()
-                        );
-                        unsent = candidates;
-                    }
-                    // Refused (e.g. INVALID_ARGUMENT): resending the same request would fail again.
                     Err(e) => {
-                        tracing::warn!("push_buffer refused: {e}; {} buffer candidates dropped", candidates.len())
+                        // The window's reports count in the next push instead (after a deadline
+                        // the push may have landed, so they can count twice, and B can get a
+                        // duplicate).
+                        core.lock().unwrap_or_else(|p| p.into_inner()).restore_stats(taken);
+                        if is_transient(e.code()) {
+                            // The coordinator was unreachable or busy: keep the newest
+                            // MAX_UNSENT_CANDIDATES for the next push.
+                            let drop = candidates.len().saturating_sub(MAX_UNSENT_CANDIDATES);
+                            candidates.drain(..drop);
+                            tracing::warn!(
+                                "push_buffer: {e}; {} buffer candidates kept for the next push",
+                                candidates.len()
+                            );
+                            unsent = candidates;
+                        } else {
+                            // Refused (e.g. INVALID_ARGUMENT): resending the same candidates would
+                            // fail again.
+                            tracing::warn!("push_buffer refused: {e}; {} buffer candidates dropped", candidates.len());
+                        }
                     }
                 }
             }

@@ -76,6 +76,28 @@ impl Window {
         let b = (((dxi + 1.0) / 2.0 * DXI_HIST_BINS as f32).floor() as isize).clamp(0, DXI_HIST_BINS as isize - 1);
         self.hist[b as usize] += 1;
     }
+
+    /// Fold in another window's reports (the sums add, so means and spreads stay exact).
+    fn merge(&mut self, o: &Window) {
+        self.n += o.n;
+        self.dxi += o.dxi;
+        self.dxi_sq += o.dxi_sq;
+        self.xi_per += o.xi_per;
+        self.xi_org += o.xi_org;
+        self.infeasible += o.infeasible;
+        for (h, &k) in self.hist.iter_mut().zip(&o.hist) {
+            *h += k;
+        }
+    }
+}
+
+/// A stats window taken for a push to the coordinator ([`PerturberCore::take_stats`]). Where
+/// the push fails, [`PerturberCore::restore_stats`] gives it back, so that its reports count in
+/// the next push instead of being lost.
+#[derive(Debug)]
+pub struct TakenStats {
+    pub stats: v1::PerturberStats,
+    window: Window,
 }
 
 /// One G_φ update (or, in `random` mode, one scored batch): a row of `perturber.csv`.
@@ -516,10 +538,14 @@ impl PerturberCore {
     }
 
     /// [`PerturberCore::stats`], then start a new window.
-    pub fn take_stats(&mut self) -> v1::PerturberStats {
-        let s = self.stats();
-        self.window = Window::default();
-        s
+    pub fn take_stats(&mut self) -> TakenStats {
+        let stats = self.stats();
+        TakenStats { stats, window: std::mem::take(&mut self.window) }
+    }
+
+    /// Give back a window whose push failed: its reports join the current window.
+    pub fn restore_stats(&mut self, taken: TakenStats) {
+        self.window.merge(&taken.window);
     }
 
     /// G_φ checkpoint bytes (`None` in `random` mode).
@@ -699,10 +725,41 @@ mod tests {
         assert!(batches[0].update.is_some());
         assert_eq!(c.stats().updates, 1);
         assert!(message(c.report(report(ids[0], vec![0.1], vec![0.1]))).contains("unknown"), "reported once only");
-        let s = c.take_stats();
+        let s = c.take_stats().stats;
         assert_eq!(s.reports, 4);
         assert!(s.delta_xi_mean > 0.0 && s.delta_xi_hist.iter().sum::<u64>() == 4);
         assert_eq!(c.stats().delta_xi_hist.iter().sum::<u64>(), 0, "a new window after take_stats");
+    }
+
+    /// A window given back after a failed push counts in the next one: the stats then equal
+    /// those of a core whose pushes never failed.
+    #[test]
+    fn a_window_given_back_counts_in_the_next_push() {
+        let threats = [
+            (vec![0.9, 0.9], vec![0.1]),
+            (vec![0.3], vec![0.6, 0.2]),
+            (vec![0.5, 0.1], vec![0.5]),
+            (vec![0.8], vec![0.0]),
+        ];
+        // The same four reports to two cores; one of them has a push fail after the second.
+        let (mut failing, mut steady) = (core("random"), core("random"));
+        for (fails, c) in [(true, &mut failing), (false, &mut steady)] {
+            let ids: Vec<u64> = perturb(c, 1, 4).unwrap().items.iter().map(|i| i.perturbation_id).collect();
+            let mut failed_push = None;
+            for (k, (&id, (c_per, c_org))) in ids.iter().zip(&threats).enumerate() {
+                c.report(report(id, c_per.clone(), c_org.clone())).unwrap();
+                if fails && k == 1 {
+                    failed_push = Some(c.take_stats());
+                }
+            }
+            if let Some(taken) = failed_push {
+                assert_eq!(taken.stats.delta_xi_hist.iter().sum::<u64>(), 2, "the failed push's window");
+                c.restore_stats(taken);
+            }
+        }
+        let (given_back, want) = (failing.take_stats().stats, steady.take_stats().stats);
+        assert_eq!(given_back.delta_xi_hist.iter().sum::<u64>(), 4, "both windows");
+        assert_eq!(given_back, want);
     }
 
     #[test]
