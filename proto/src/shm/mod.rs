@@ -28,7 +28,8 @@
 //! `try_remove_stale_resources`), and calls `node.wait(Duration::ZERO)` once so iceoryx2's SIGINT/SIGTERM handler
 //! is registered and a terminated process still cleans up. From then on a SIGTERM does **not** kill the process:
 //! poll [`ChunkPublisher::termination_requested`] / [`ChunkSubscriber::termination_requested`] (blocking calls
-//! here return [`ShmError::Terminated`]).
+//! here return [`ShmError::Terminated`], a publish blocked on a full subscriber included). iceoryx2 hands a
+//! termination request out once, so it is latched here for every port of the process.
 //!
 //! **Memory**: each publisher preallocates `max_subscribers · (buffer_chunks + 2) + 2` samples of
 //! `max_chunk_bytes` in `/dev/shm` (about 200 MB at the single_host chunk of ~17 MB with the defaults); containers
@@ -39,6 +40,7 @@
 mod publisher;
 mod subscriber;
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
@@ -200,13 +202,33 @@ fn create_node(name: &str) -> Result<Node<ShmService>, ShmError> {
     }
     let node_name = NodeName::new(name).map_err(ice("NodeName::new"))?;
     let node = NodeBuilder::new().name(&node_name).create::<ShmService>().map_err(ice("NodeBuilder::create"))?;
-    node.wait(Duration::ZERO).map_err(|_| ShmError::Terminated)?;
+    if termination_requested(&node) {
+        return Err(ShmError::Terminated);
+    }
     Ok(node)
 }
 
-/// True once SIGINT/SIGTERM was received (iceoryx2's handler is installed by [`create_node`]).
+/// A termination request seen once (iceoryx2 hands each SIGINT/SIGTERM out once: whoever reads it first
+/// consumes it), so that every port's poll and every blocked send see it.
+static TERMINATION_SEEN: AtomicBool = AtomicBool::new(false);
+
+/// True once SIGINT/SIGTERM was received (iceoryx2's handler is installed by [`create_node`]), latched.
 fn termination_requested(node: &Node<ShmService>) -> bool {
-    node.wait(Duration::ZERO).is_err()
+    termination_seen() || latch_termination(node.wait(Duration::ZERO).is_err())
+}
+
+/// [`termination_requested`] without a node: for the publisher's backpressure handler, which runs inside a
+/// blocked send.
+fn termination_seen() -> bool {
+    TERMINATION_SEEN.load(Ordering::Acquire)
+        || latch_termination(iceoryx2_bb_posix::signal::SignalHandler::termination_requested())
+}
+
+fn latch_termination(requested: bool) -> bool {
+    if requested {
+        TERMINATION_SEEN.store(true, Ordering::Release);
+    }
+    requested
 }
 
 type TrajectoryService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ShmService, [u8], ()>;

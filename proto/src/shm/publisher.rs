@@ -102,9 +102,10 @@ impl ChunkPublisher {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(MAX_LOANED)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            // RetryUntilDelivered, but bounded: past `send_timeout` the send fails instead of blocking forever.
+            // RetryUntilDelivered, but bounded: past `send_timeout`, or once the process is told to terminate, the
+            // send fails instead of blocking on.
             .set_backpressure_handler(move |info: &BackpressureInfo| {
-                if info.elapsed_time >= send_timeout {
+                if info.elapsed_time >= send_timeout || super::termination_seen() {
                     BackpressureAction::DiscardDataAndFail
                 } else {
                     BackpressureAction::Retry
@@ -145,12 +146,16 @@ impl ChunkPublisher {
 
     /// Sends a written sample to the subscriber, first completing the handshake if this publisher has none yet
     /// (waiting up to [`ShmConfig::ready_timeout`]). Blocks while the subscriber's buffer is full, up to
-    /// [`ShmConfig::send_timeout`]. A send that reaches no subscriber is [`ShmError::NotDelivered`].
+    /// [`ShmConfig::send_timeout`] or until SIGINT/SIGTERM ([`ShmError::Terminated`]). A send that reaches no
+    /// subscriber is [`ShmError::NotDelivered`].
     pub fn publish(&mut self, chunk: LoanedChunk) -> Result<(), ShmError> {
         if !self.is_ready {
             self.wait_ready(self.cfg.ready_timeout)?;
         }
-        let num_delivered = chunk.sample.send().map_err(ice("send"))?;
+        let num_delivered = chunk
+            .sample
+            .send()
+            .map_err(|e| if super::termination_seen() { ShmError::Terminated } else { ice("send")(e) })?;
         if num_delivered == 0 {
             self.is_ready = false;
             return Err(ShmError::NotDelivered { actor_id: self.actor_id, num_published: self.num_published });
