@@ -25,8 +25,8 @@
 //! actors kept draining one actor while the other's chunks aged past `max_policy_lag` and were dropped.)
 //!
 //! **Process hygiene**: opening a port first removes the stale resources of dead nodes (`Node::list` +
-//! `try_remove_stale_resources`), and calls `node.wait(Duration::ZERO)` once so iceoryx2's SIGINT/SIGTERM handler
-//! is registered and a terminated process still cleans up. From then on a SIGTERM does **not** kill the process:
+//! `try_remove_stale_resources`), and asks iceoryx2's signal handler once so that its SIGINT/SIGTERM handler is
+//! registered and a terminated process still cleans up. From then on a SIGTERM does **not** kill the process:
 //! poll [`ChunkPublisher::termination_requested`] / [`ChunkSubscriber::termination_requested`] (blocking calls
 //! here return [`ShmError::Terminated`], a publish blocked on a full subscriber included). iceoryx2 hands a
 //! termination request out once, so it is latched here for every port of the process.
@@ -194,7 +194,7 @@ pub fn remove_dead_nodes() -> Result<usize, ShmError> {
     Ok(num_removed)
 }
 
-/// Creates a node after dead-node cleanup and registers iceoryx2's signal handler with one zero wait.
+/// Creates a node after dead-node cleanup and registers iceoryx2's signal handler (by asking it once).
 fn create_node(name: &str) -> Result<Node<ShmService>, ShmError> {
     let num_removed = remove_dead_nodes()?;
     if num_removed > 0 {
@@ -202,7 +202,7 @@ fn create_node(name: &str) -> Result<Node<ShmService>, ShmError> {
     }
     let node_name = NodeName::new(name).map_err(ice("NodeName::new"))?;
     let node = NodeBuilder::new().name(&node_name).create::<ShmService>().map_err(ice("NodeBuilder::create"))?;
-    if termination_requested(&node) {
+    if termination_requested() {
         return Err(ShmError::Terminated);
     }
     Ok(node)
@@ -212,19 +212,14 @@ fn create_node(name: &str) -> Result<Node<ShmService>, ShmError> {
 /// consumes it), so that every port's poll and every blocked send see it.
 static TERMINATION_SEEN: AtomicBool = AtomicBool::new(false);
 
-/// True once SIGINT/SIGTERM was received (iceoryx2's handler is installed by [`create_node`]), latched.
-fn termination_requested(node: &Node<ShmService>) -> bool {
-    termination_seen() || latch_termination(node.wait(Duration::ZERO).is_err())
-}
-
-/// [`termination_requested`] without a node: for the publisher's backpressure handler, which runs inside a
-/// blocked send.
-fn termination_seen() -> bool {
-    TERMINATION_SEEN.load(Ordering::Acquire)
-        || latch_termination(iceoryx2_bb_posix::signal::SignalHandler::termination_requested())
-}
-
-fn latch_termination(requested: bool) -> bool {
+/// True once SIGINT/SIGTERM was received, latched. Reads iceoryx2's signal handler (the one `Node::wait`
+/// reads), which registers itself on first use; needs no node, so the publisher's backpressure handler can ask
+/// from inside a blocked send.
+fn termination_requested() -> bool {
+    if TERMINATION_SEEN.load(Ordering::Acquire) {
+        return true;
+    }
+    let requested = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
     if requested {
         TERMINATION_SEEN.store(true, Ordering::Release);
     }

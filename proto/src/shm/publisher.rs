@@ -57,7 +57,8 @@ pub struct ChunkPublisher {
     _trajectories: TrajectoryService,
     _to_learner_service: EventService,
     _to_actors_service: EventService,
-    node: Node<ShmService>,
+    /// Kept alive with its ports (and so registered, and cleaned up at exit, as a node of this process).
+    _node: Node<ShmService>,
     run_id: String,
     actor_id: u32,
     token: EventId,
@@ -105,7 +106,7 @@ impl ChunkPublisher {
             // RetryUntilDelivered, but bounded: past `send_timeout`, or once the process is told to terminate, the
             // send fails instead of blocking on.
             .set_backpressure_handler(move |info: &BackpressureInfo| {
-                if info.elapsed_time >= send_timeout || super::termination_seen() {
+                if info.elapsed_time >= send_timeout || super::termination_requested() {
                     BackpressureAction::DiscardDataAndFail
                 } else {
                     BackpressureAction::Retry
@@ -120,7 +121,7 @@ impl ChunkPublisher {
             _trajectories: trajectories,
             _to_learner_service: to_learner_service,
             _to_actors_service: to_actors_service,
-            node,
+            _node: node,
             run_id: run_id.to_owned(),
             actor_id,
             token: token_of(actor_id),
@@ -155,7 +156,7 @@ impl ChunkPublisher {
         let num_delivered = chunk
             .sample
             .send()
-            .map_err(|e| if super::termination_seen() { ShmError::Terminated } else { ice("send")(e) })?;
+            .map_err(|e| if super::termination_requested() { ShmError::Terminated } else { ice("send")(e) })?;
         if num_delivered == 0 {
             self.is_ready = false;
             return Err(ShmError::NotDelivered { actor_id: self.actor_id, num_published: self.num_published });
@@ -208,6 +209,6 @@ impl ChunkPublisher {
 
     /// True once SIGINT/SIGTERM was received.
     pub fn termination_requested(&self) -> bool {
-        super::termination_requested(&self.node)
+        super::termination_requested()
     }
 }

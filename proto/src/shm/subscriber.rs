@@ -164,7 +164,7 @@ impl ChunkSubscriber {
 
     /// True once SIGINT/SIGTERM was received.
     pub fn termination_requested(&self) -> bool {
-        super::termination_requested(&self.node)
+        super::termination_requested()
     }
 
     /// Subscribes to the service of every actor that said hello (once) and connects to its publishers, then
