@@ -17,7 +17,23 @@ pub enum Control {
     AllVehicles,
 }
 
-/// Layout of one agent's observation: ego (6), P partner slots × 10, R road slots × 13.
+/// How the objects that the policy does not drive move (ARCHITECTURE §4, `sim.traffic`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Traffic {
+    /// Non-reactive log replay on each object's warped clock (the paper's GPUDrive setting).
+    /// Default.
+    #[default]
+    Log,
+    /// Each object follows its logged path with an IDM speed profile
+    /// ([`crate::world::traffic`]): it tracks its log's speed (scaled by 1 + δv) and brakes for
+    /// whatever is ahead of it on its path, the ego included, as nuPlan's and Waymax's reactive
+    /// agents do.
+    Reactive,
+}
+
+/// Layout of one agent's observation: ego (6: speed/30, length/10, width/5, goal x/50 and
+/// y/50 in the agent frame, share of the episode left), P partner slots × 10, R road slots × 13.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct ObsLayout {
     /// Partner slots P (default 16; `gpudrive` preset 63).
@@ -59,8 +75,9 @@ impl ObsLayout {
     /// snapshots so a snapshot for another layout is refused.
     pub fn hash(&self) -> u64 {
         let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        // Version 2: ego feature 5 is the share of the episode left (was a collided flag).
         for v in [
-            1u64,
+            2u64,
             Self::EGO_DIM as u64,
             Self::PARTNER_DIM as u64,
             Self::ROAD_DIM as u64,
@@ -100,11 +117,15 @@ pub struct RewardConfig {
     /// is a dense progress bonus, not policy-invariant: it pays for ending closer to the goal,
     /// by a collision too, and with w > |collision| a crash near the goal can pay off.
     pub goal_progress: f32,
+    /// TTC shaping weight (default 0, off): each step at which the agent fails the TTC
+    /// metric's test (its box, moved along its heading at its speed by 0.3, 0.6 or 0.9 s, hits
+    /// an object ahead moved at its own velocity; ARCHITECTURE §6) pays −`ttc_violation`.
+    pub ttc_violation: f32,
 }
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        RewardConfig { collision: -3.5, off_road: -0.75, goal: 0.5, goal_progress: 0.0 }
+        RewardConfig { collision: -3.5, off_road: -0.75, goal: 0.5, goal_progress: 0.0, ttc_violation: 0.0 }
     }
 }
 
@@ -120,6 +141,12 @@ pub struct SimConfig {
     pub collision_box_scale: f32,
     /// Goal radius in metres (default 2.0).
     pub goal_radius_m: f32,
+    /// Background traffic: `log` replay (default) or `reactive` IDM along the logged paths.
+    pub traffic: Traffic,
+    /// End a controlled agent's episode when it goes off-road, as GPUDrive removes agents that
+    /// hit a road edge (default false: the paper's reading, −0.75 every off-road step). When
+    /// true, the off-road penalty is paid once, at the step the agent leaves the road.
+    pub offroad_ends_episode: bool,
     /// Reward weights.
     pub reward: RewardConfig,
 }
@@ -131,6 +158,8 @@ impl Default for SimConfig {
             obs: ObsLayout::DEFAULT,
             collision_box_scale: 1.0,
             goal_radius_m: crate::world::GOAL_RADIUS_M,
+            traffic: Traffic::Log,
+            offroad_ends_episode: false,
             reward: RewardConfig::default(),
         }
     }
@@ -162,6 +191,7 @@ impl SimConfig {
             ("reward.off_road", self.reward.off_road),
             ("reward.goal", self.reward.goal),
             ("reward.goal_progress", self.reward.goal_progress),
+            ("reward.ttc_violation", self.reward.ttc_violation),
         ] {
             if !v.is_finite() {
                 errs.push(format!("{k} must be finite, got {v}"));

@@ -26,6 +26,6 @@ pub mod threat;
 pub mod vec_env;
 pub mod world;
 
-pub use config::{Control, ObsLayout, SimConfig};
+pub use config::{Control, ObsLayout, SimConfig, Traffic};
 pub use perturb::{EpisodeInit, Perturbation, ZMax};
 pub use scene::Scene;

@@ -1,4 +1,4 @@
-//! Scene sources: `dir:PATH` (GPUDrive JSON files) and `gen:FAMILY[,FAMILY…]@A..B`
+//! Scene sources: `dir:PATH` (the GPUDrive JSON files of a folder, or one `.json` file) and `gen:FAMILY[,FAMILY…]@A..B`
 //! (generated scenes; `*` means every family), loaded lazily with a bounded cache.
 //!
 //! Scene ids are `file:<stem>` and `gen/<family>/<seed>`. A generated source enumerates
@@ -90,6 +90,10 @@ impl SceneSource {
 
     pub fn open(spec: SourceSpec, gen_cfg: GenConfig, load: LoadOptions) -> Result<SceneSource, SourceError> {
         let files = match &spec {
+            // `dir:FILE.json` is a source of that one scene.
+            SourceSpec::Dir(file) if file.is_file() && file.extension().is_some_and(|e| e == "json") => {
+                vec![file.clone()]
+            }
             SourceSpec::Dir(dir) => {
                 let rd = std::fs::read_dir(dir)
                     .map_err(|source| SourceError::Dir { path: dir.display().to_string(), source })?;

@@ -34,6 +34,8 @@
 //! Boxes in collision tests are the collision boxes (`collision_box_scale`), as in the world.
 //! Observing stops after the step where the ego's episode ends (collision or goal).
 
+pub mod interval;
+
 use crate::math::Obb;
 use crate::scene::{EPISODE_END_STEP, EPISODE_START_STEP, ObjectLogs, ObjectType, Scene};
 use crate::world::World;
@@ -90,6 +92,18 @@ pub struct EpisodeMetrics {
     pub steps: u32,
     /// Type of the ego's (first) collision.
     pub collision_kind: Option<CollisionKind>,
+    /// The ego had an at-fault collision (NC's rule, [`at_fault`]).
+    pub at_fault: bool,
+    /// The ego's (first) collision was with a pedestrian or cyclist.
+    pub collided_vru: bool,
+}
+
+impl EpisodeMetrics {
+    /// The ego was hit from behind by a moving object while itself moving (NAVSIM's
+    /// active-rear), or hit while stopped: collisions the policy did not cause.
+    pub fn rear_ended(&self) -> bool {
+        matches!(self.collision_kind, Some(CollisionKind::ActiveRear | CollisionKind::StoppedEgo))
+    }
 }
 
 /// Classify a collision between the ego box and another box (NAVSIM `get_collision_type`).
@@ -140,7 +154,7 @@ pub fn is_static_object(scene: &Scene, obj: usize) -> bool {
 }
 
 /// Does the ego's projected box hit an object ahead within 0.9 s (NAVSIM TTC)?
-fn ttc_hit(w: &World, ego: usize) -> bool {
+pub(crate) fn ttc_hit(w: &World, ego: usize) -> bool {
     let speed = w.speed[ego];
     if speed.is_nan() || speed < TTC_MIN_EGO_SPEED_MPS {
         return false;
@@ -215,6 +229,8 @@ pub struct MetricsTracker {
     collided: bool,
     off_road: bool,
     kind: Option<CollisionKind>,
+    at_fault: bool,
+    vru: bool,
     dist_m: f64,
     last: [f32; 2],
     steps: u32,
@@ -234,6 +250,8 @@ impl MetricsTracker {
             collided: false,
             off_road: false,
             kind: None,
+            at_fault: false,
+            vru: false,
             dist_m: 0.0,
             last: [w.x[ego], w.y[ego]],
             steps: 0,
@@ -258,9 +276,11 @@ impl MetricsTracker {
             let kind = classify_collision(&w.obb(ego, true), w.speed[ego], &w.obb(j, true), w.speed[j]);
             if !self.collided {
                 self.kind = Some(kind);
+                self.vru = w.scene.objects.kind[j] != ObjectType::Vehicle;
             }
             self.collided = true;
             if at_fault(kind, ev.off_road) {
+                self.at_fault = true;
                 self.nc = self.nc.min(if is_static_object(&w.scene, j) { 0.5 } else { 0.0 });
             }
         }
@@ -285,6 +305,8 @@ impl MetricsTracker {
             km: (self.dist_m / 1000.0) as f32,
             steps: self.steps,
             collision_kind: self.kind,
+            at_fault: self.at_fault,
+            collided_vru: self.vru,
         }
     }
 }

@@ -49,6 +49,8 @@ fn rear_end_by_a_sped_up_follower_is_not_at_fault() {
     assert!(m.collided, "{m:?}");
     assert_eq!(m.collision_kind, Some(CollisionKind::ActiveRear));
     assert_eq!(m.nc, 1.0);
+    // The split: not at fault, rear-ended, with a vehicle.
+    assert!(!m.at_fault && m.rear_ended() && !m.collided_vru, "{m:?}");
     assert!((14..=15).contains(&m.steps), "{m:?}");
     // The follower is behind, so it never counts for TTC.
     assert_eq!((m.ttc, m.dac, m.goal), (1.0, 1.0, false));
@@ -65,6 +67,7 @@ fn driving_into_a_slower_car_is_active_front_and_at_fault() {
     assert!(m.collided);
     assert_eq!(m.collision_kind, Some(CollisionKind::ActiveFront));
     assert_eq!(m.nc, 0.0);
+    assert!(m.at_fault && !m.rear_ended() && !m.collided_vru, "{m:?}");
     // It was ahead within 0.9 s well before contact.
     assert_eq!(m.ttc, 0.0);
     // 15.5 m / 9 m/s ≈ 1.72 s → contact on step 18.
@@ -214,6 +217,22 @@ fn collision_classification_rules() {
     ] {
         assert_eq!((at_fault(kind, false), at_fault(kind, true)), (on, off), "{kind:?}");
     }
+}
+
+#[test]
+fn driving_into_a_walking_pedestrian_is_an_at_fault_vru_collision() {
+    // Ego 10 m/s, a pedestrian ahead walking the same way at 1 m/s (20 m apart): the same
+    // geometry as the slower car above, so contact on step 18, front first, at fault.
+    let mut ped = track(20.0, 0.0, 0.0, 1.0);
+    ped.kind = "pedestrian".into();
+    ped.width = 0.8;
+    ped.length = 0.8;
+    let sc = scene(vec![track(0.0, 0.0, 0.0, 10.0), ped], vec![far_edge()]);
+    let mut w = world(&sc, &Perturbation::ZERO);
+    let m = run(&mut w, |_| coast());
+    assert!(m.collided && m.collided_vru && m.at_fault && !m.rear_ended(), "{m:?}");
+    assert_eq!(m.collision_kind, Some(CollisionKind::ActiveFront));
+    assert_eq!(m.nc, 0.0);
 }
 
 #[test]

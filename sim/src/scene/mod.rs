@@ -165,7 +165,7 @@ impl ObjectLogs {
 }
 
 /// A compiled scene: centred f32 state, ready to simulate. Shared through `Arc`.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct Scene {
     /// `file:<stem>` or `gen/<family>/<seed>`.
     pub id: String,
@@ -306,6 +306,16 @@ impl Scene {
         let raw = load_scene_file(path, opts)?;
         let stem = path.file_stem().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
         Scene::compile(&raw, format!("file:{stem}"), &file)
+    }
+
+    /// The same scene with object `obj` as the ego (its log as the expert route, its goal as the
+    /// goal); the id gains `@obj<N>` with N the object's index in the file. For evaluating on
+    /// every vehicle of a real scene (`actor eval --all-egos`). Copies the object logs.
+    pub fn with_ego(&self, obj: usize) -> Scene {
+        let mut s = self.clone();
+        s.sdc_idx = obj.min(self.objects.num_objects.saturating_sub(1));
+        s.id = format!("{}@obj{}", self.id, self.objects.raw_idx.get(obj).copied().unwrap_or(obj as u32));
+        s
     }
 
     /// Vehicles controlled under `control = "all_vehicles"`: valid at t₀, not expert, and not

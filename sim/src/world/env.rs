@@ -7,8 +7,9 @@
 
 use super::collision::{DynamicGrid, LaneCache, outside_drivable_cached, touches_edge};
 use super::dynamics::{KinState, bicycle_step, decode_action};
-use super::replay::replay;
-use crate::config::{Control, SimConfig};
+use super::replay::{log_at, replay, warped_log_step};
+use super::traffic::{Bodies, advance_along_log, nearest_leader, reactive_accel};
+use crate::config::{Control, SimConfig, Traffic};
 use crate::math::Obb;
 use crate::perturb::EpisodeInit;
 use crate::scene::{DT_S, EPISODE_END_STEP, EPISODE_START_STEP, ObjectType, Scene};
@@ -69,6 +70,14 @@ pub struct World {
     pub ego_ignore: Vec<bool>,
     clock_dv: Vec<f32>,
     clock_shift_steps: Vec<f32>,
+    /// Reactive traffic ([`super::traffic`]): each object's position τ on its log path, its
+    /// speed, the acceleration chosen this step, whether it is on its path yet, and whether a
+    /// leader holds it back this step.
+    traffic_tau: Vec<f32>,
+    traffic_v: Vec<f32>,
+    traffic_acc: Vec<f32>,
+    traffic_live: Vec<bool>,
+    traffic_held: Vec<bool>,
     // Per controlled agent; agent 0 is always the ego.
     pub agents: Vec<u32>,
     /// Agents that replay their own log instead of acting (the "expert" policy). Cleared by
@@ -108,6 +117,11 @@ impl World {
             ego_ignore: Vec::new(),
             clock_dv: Vec::new(),
             clock_shift_steps: Vec::new(),
+            traffic_tau: Vec::new(),
+            traffic_v: Vec::new(),
+            traffic_acc: Vec::new(),
+            traffic_live: Vec::new(),
+            traffic_held: Vec::new(),
             agents: Vec::new(),
             expert: Vec::new(),
             done: Vec::new(),
@@ -149,8 +163,11 @@ impl World {
     }
 
     /// The per-object f32 columns, for sizing them together.
-    fn f32_columns(&mut self) -> [&mut Vec<f32>; 8] {
+    fn f32_columns(&mut self) -> [&mut Vec<f32>; 11] {
         [
+            &mut self.traffic_tau,
+            &mut self.traffic_v,
+            &mut self.traffic_acc,
             &mut self.x,
             &mut self.y,
             &mut self.heading,
@@ -167,7 +184,15 @@ impl World {
         for v in self.f32_columns() {
             v.reserve(num_objects.saturating_sub(v.len()));
         }
-        for v in [&mut self.present, &mut self.ego_ignore, &mut self.expert, &mut self.done, &mut self.was_off_road] {
+        for v in [
+            &mut self.present,
+            &mut self.ego_ignore,
+            &mut self.expert,
+            &mut self.done,
+            &mut self.was_off_road,
+            &mut self.traffic_live,
+            &mut self.traffic_held,
+        ] {
             v.reserve(num_objects.saturating_sub(v.len()));
         }
         self.agent_of.reserve(num_objects.saturating_sub(self.agent_of.len()));
@@ -218,8 +243,17 @@ impl World {
         for (a, &j) in self.agents.iter().enumerate() {
             self.agent_of[j as usize] = a as u32;
         }
+        self.traffic_live.clear();
+        self.traffic_live.resize(n, false);
+        self.traffic_held.clear();
+        self.traffic_held.resize(n, false);
         for j in 0..n {
             self.place_log_object(j, 0);
+            if self.present[j] {
+                self.traffic_live[j] = true;
+                self.traffic_tau[j] = warped_log_step(0, self.clock_dv[j], self.clock_shift_steps[j]);
+                self.traffic_v[j] = self.speed[j];
+            }
         }
         // Controlled agents start from their (log) state at t₀; the ego from the perturbed start.
         for a in 0..self.agents.len() {
@@ -410,6 +444,22 @@ impl World {
     pub fn step(&mut self, actions: &[u16]) {
         self.advance(actions);
         self.detect_events();
+        self.pay_ttc_shaping();
+    }
+
+    /// TTC shaping (`reward.ttc_violation`, off by default): −w for every agent still driving
+    /// that fails the TTC metric's test this step.
+    pub fn pay_ttc_shaping(&mut self) {
+        let w = self.cfg.reward.ttc_violation;
+        if w == 0.0 {
+            return;
+        }
+        for a in 0..self.agents.len() {
+            if !self.done[a] && crate::metrics::ttc_hit(self, self.agents[a] as usize) {
+                self.reward[a] -= w;
+                self.episode_return[a] -= w;
+            }
+        }
     }
 
     /// Phase 1 of a step: move controlled agents (bicycle) and replay logged objects.
@@ -452,13 +502,107 @@ impl World {
             self.vx[j] = s.speed * cs;
             self.vy[j] = s.speed * sn;
         }
-        // 2. Logged objects on their warped clocks.
-        for j in 0..self.scene.objects.num_objects {
-            if self.agent_of[j] == NOT_AGENT {
-                self.place_log_object(j, k);
+        // 2. Logged objects on their warped clocks, or along their logged paths (reactive).
+        match self.cfg.traffic {
+            Traffic::Log => {
+                for j in 0..self.scene.objects.num_objects {
+                    if self.agent_of[j] == NOT_AGENT {
+                        self.place_log_object(j, k);
+                    }
+                }
             }
+            Traffic::Reactive => self.advance_reactive(k),
         }
         self.step_idx = k;
+    }
+
+    /// Reactive traffic to episode step `k` ([`super::traffic`]): every object's acceleration
+    /// is chosen from the state at k − 1 (the agents already moved), then all move.
+    fn advance_reactive(&mut self, k: usize) {
+        let n = self.scene.objects.num_objects;
+        {
+            let o = &self.scene.objects;
+            let bodies = Bodies {
+                x: &self.x,
+                y: &self.y,
+                heading: &self.heading,
+                vx: &self.vx,
+                vy: &self.vy,
+                present: &self.present,
+                length: &o.length,
+                width: &o.width,
+            };
+            for j in 0..n {
+                if self.agent_of[j] != NOT_AGENT || !self.traffic_live[j] {
+                    continue;
+                }
+                let (dv, shift) = (self.clock_dv[j], self.clock_shift_steps[j]);
+                // Desired speed: the log's at the nominal clock, else at the object's place.
+                let v0 = match replay(o, j, k, dv, shift) {
+                    Some(s) => (s.vx * s.vx + s.vy * s.vy).sqrt(),
+                    None => {
+                        log_at(o, j, self.traffic_tau[j], 1.0 + dv).map_or(0.0, |s| (s.vx * s.vx + s.vy * s.vy).sqrt())
+                    }
+                };
+                let (a, held) = reactive_accel(self.traffic_v[j], v0, nearest_leader(&bodies, j), DT_S);
+                self.traffic_acc[j] = a;
+                self.traffic_held[j] = held;
+            }
+        }
+        for j in 0..n {
+            if self.agent_of[j] != NOT_AGENT {
+                continue;
+            }
+            let (dv, shift) = (self.clock_dv[j], self.clock_shift_steps[j]);
+            let tau_nom = warped_log_step(k, dv, shift);
+            if !self.traffic_live[j] {
+                // Not on its path yet (spawn shift, late log) or off it (path ended): the log clock.
+                self.place_log_object(j, k);
+                if self.present[j] {
+                    self.traffic_live[j] = true;
+                    self.traffic_tau[j] = tau_nom;
+                    self.traffic_v[j] = self.speed[j];
+                }
+                continue;
+            }
+            let held = self.traffic_held[j];
+            let in_step = self.traffic_tau[j] >= warped_log_step(k - 1, dv, shift) - 1e-4;
+            if in_step && !held {
+                // In step with its log and nothing in the way: exactly log replay.
+                self.place_log_object(j, k);
+                if self.present[j] {
+                    self.traffic_tau[j] = tau_nom;
+                    self.traffic_v[j] = self.speed[j];
+                } else {
+                    self.traffic_live[j] = false;
+                }
+                continue;
+            }
+            let v = self.traffic_v[j];
+            let a = self.traffic_acc[j];
+            let v1 = (v + a * DT_S).max(0.0);
+            // Mean speed over the step, integrated only up to a stop.
+            let v_mid = if v + a * DT_S >= 0.0 { 0.5 * (v + v1) } else { 0.5 * v * (v / -a) / DT_S };
+            let adv = advance_along_log(&self.scene.objects, j, self.traffic_tau[j], v_mid * DT_S, tau_nom);
+            let state = if adv.ended { None } else { log_at(&self.scene.objects, j, adv.tau, 1.0) };
+            match state {
+                Some(s) => {
+                    let (sn, cs) = s.heading.sin_cos();
+                    self.x[j] = s.x;
+                    self.y[j] = s.y;
+                    self.heading[j] = s.heading;
+                    self.speed[j] = v1;
+                    self.vx[j] = v1 * cs;
+                    self.vy[j] = v1 * sn;
+                    self.traffic_tau[j] = adv.tau;
+                    self.traffic_v[j] = v1;
+                }
+                None => {
+                    self.present[j] = false;
+                    self.traffic_live[j] = false;
+                }
+            }
+        }
     }
 
     /// Phase 2 of a step: collisions (grid broadphase + parry2d), off-road, goal, reward, and
@@ -531,7 +675,10 @@ impl World {
         }
         // 4. Collided or arrived agents are removed and their episode ends.
         for a in 0..self.agents.len() {
-            if !self.done[a] && (self.events[a].collided_with.is_some() || self.events[a].goal) {
+            let ev = self.events[a];
+            if !self.done[a]
+                && (ev.collided_with.is_some() || ev.goal || (self.cfg.offroad_ends_episode && ev.off_road))
+            {
                 self.done[a] = true;
                 self.present[self.agents[a] as usize] = false;
             }
@@ -578,5 +725,119 @@ mod tests {
         let (r2, g2, _) = run(shaped, -4.0);
         assert!(!g2);
         assert!((r2 - 2.0 * 12.5 / 80.0).abs() < 1e-3, "{r2}");
+    }
+
+    /// The ego brakes to a stop at 4 m/s² from 10 m/s; a follower 15 m behind logs 10 m/s.
+    /// Returns (the ego was hit, the follower's final bumper gap to the ego in m).
+    fn stopped_ego_with_follower(traffic: Traffic) -> (bool, f32) {
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(-15.0, 0.0, 10.0)], 5.5));
+        let cfg = SimConfig { traffic, ..SimConfig::default() };
+        let mut w = World::new(cfg, &apply(&scene, &Perturbation::ZERO).unwrap());
+        let brake = encode_action(-4.0, 0.0);
+        let mut hit = false;
+        while !w.is_over() {
+            w.step(&[brake]);
+            hit |= w.events[0].collided_with.is_some();
+        }
+        (hit, w.x[0] - w.x[1] - 4.5)
+    }
+
+    #[test]
+    fn log_followers_rear_end_a_stopped_ego_and_reactive_ones_do_not() {
+        let (hit_log, _) = stopped_ego_with_follower(Traffic::Log);
+        assert!(hit_log, "log replay drives through the stopped ego");
+        let (hit_reactive, gap) = stopped_ego_with_follower(Traffic::Reactive);
+        assert!(!hit_reactive, "the reactive follower brakes for the ego");
+        // IDM holds it about s₀ = 2 m behind (it stops a little past s₀ from the braking).
+        assert!(gap > 0.5 && gap < 4.0, "final gap {gap} m");
+    }
+
+    #[test]
+    fn reactive_traffic_with_nothing_in_the_way_is_the_log() {
+        // The ego keeps ahead at the log's speed: every object replays its log exactly.
+        let scene = compile(&straight_road(
+            &[Car::at(0.0, 0.0, 10.0), Car::at(-30.0, 0.0, 10.0), Car::at(10.0, 3.5, 12.0)],
+            5.5,
+        ));
+        let init = apply(&scene, &Perturbation::ZERO).unwrap();
+        let mut a = World::new(SimConfig::default(), &init);
+        let mut b = World::new(SimConfig { traffic: Traffic::Reactive, ..SimConfig::default() }, &init);
+        let keep = encode_action(0.0, 0.0);
+        while !a.is_over() {
+            a.step(&[keep]);
+            b.step(&[keep]);
+            assert_eq!((&a.x, &a.y, &a.vx, &a.present), (&b.x, &b.y, &b.vx, &b.present), "step {}", a.step_idx);
+        }
+    }
+
+    #[test]
+    fn reactive_objects_keep_their_perturbations() {
+        // δv = +0.5 on the lone follower far behind: it tracks 15 m/s; δt = 1 s keeps it
+        // absent for 10 steps, as in log replay.
+        use crate::perturb::ObjectPerturbation;
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(-200.0, 0.0, 10.0)], 5.5));
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.5, dt_s: 1.0 }], Default::default()).unwrap();
+        let init = apply(&scene, &z).unwrap();
+        let mut w = World::new(SimConfig { traffic: Traffic::Reactive, ..SimConfig::default() }, &init);
+        let keep = encode_action(0.0, 0.0);
+        for k in 1..=20 {
+            w.step(&[keep]);
+            assert_eq!(w.present[1], k >= 10, "step {k}");
+        }
+        assert!((w.speed[1] - 15.0).abs() < 1e-4, "{}", w.speed[1]);
+    }
+
+    #[test]
+    fn offroad_can_end_the_episode() {
+        // The ego steers hard left off a narrow road: with `offroad_ends_episode` its episode
+        // ends at the first off-road step, paying −0.75 once.
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 3.0));
+        let cfg = SimConfig { offroad_ends_episode: true, ..SimConfig::default() };
+        let mut w = World::new(cfg, &apply(&scene, &Perturbation::ZERO).unwrap());
+        let left = encode_action(0.0, 0.6);
+        let mut off_steps = 0;
+        while !w.is_over() {
+            w.step(&[left]);
+            off_steps += w.events[0].off_road as usize;
+        }
+        assert_eq!(off_steps, 1);
+        assert!(w.terminated() && !w.truncated());
+        assert_eq!(w.episode_return[0], -0.75);
+    }
+
+    #[test]
+    fn ttc_shaping_pays_per_violating_step() {
+        // Ego at 10 m/s coasting into a car at 1 m/s 20 m ahead (a 15.5 m gap closing at 9 m/s):
+        // the TTC test fails once the gap is under 0.9 s · 9 m/s = 8.1 m, i.e. from about step
+        // 9 until the collision at step 18, and each such step pays −0.1.
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(20.0, 0.0, 1.0)], 5.5));
+        let shaped = RewardConfig { ttc_violation: 0.1, ..RewardConfig::default() };
+        let mut plain = World::new(SimConfig::default(), &apply(&scene, &Perturbation::ZERO).unwrap());
+        let mut w = World::new(
+            SimConfig { reward: shaped, ..SimConfig::default() },
+            &apply(&scene, &Perturbation::ZERO).unwrap(),
+        );
+        let keep = encode_action(0.0, 0.0);
+        let mut violations = 0;
+        while !w.is_over() {
+            w.step(&[keep]);
+            plain.step(&[keep]);
+            if !w.done[0] {
+                violations += crate::metrics::ttc_hit(&w, 0) as usize;
+            }
+        }
+        assert!((7..=10).contains(&violations), "{violations} violating steps");
+        let diff = plain.episode_return[0] - w.episode_return[0];
+        assert!((diff - 0.1 * violations as f32).abs() < 1e-5, "{diff} for {violations}");
+        // Alone on the road: nothing to pay.
+        let lone = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5));
+        let mut w = World::new(
+            SimConfig { reward: shaped, ..SimConfig::default() },
+            &apply(&lone, &Perturbation::ZERO).unwrap(),
+        );
+        while !w.is_over() {
+            w.step(&[keep]);
+        }
+        assert_eq!(w.episode_return[0], 0.5, "the goal only");
     }
 }

@@ -5,6 +5,7 @@ pub mod dynamics;
 pub mod env;
 pub mod obs;
 pub mod replay;
+pub mod traffic;
 
 pub use env::{EPISODE_STEPS, StepEvents, World};
 pub use obs::{ObsScratch, write_obs};

@@ -12,7 +12,7 @@
 //! distance moves by at most the distance travelled, so each step first brackets it around the
 //! last step's and sorts only the few candidates inside the bracket.
 
-use super::env::World;
+use super::env::{EPISODE_STEPS, World};
 use crate::config::ObsLayout;
 use crate::scene::{ObjectType, RoadType};
 
@@ -341,7 +341,9 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
     out[2] = o.width[j] * INV_WIDTH;
     out[3] = gx * inv_r;
     out[4] = gy * inv_r;
-    out[5] = if w.events[a].collided_with.is_some() { 1.0 } else { 0.0 };
+    // The share of the episode left: the goal counts only if reached in time, so without it
+    // the state is not Markov (Pardo et al. 2018, "Time Limits in Reinforcement Learning").
+    out[5] = EPISODE_STEPS.saturating_sub(w.step_idx) as f32 / EPISODE_STEPS as f32;
 
     // Partners.
     let r2 = ObsLayout::RADIUS_M * ObsLayout::RADIUS_M;
@@ -651,6 +653,14 @@ mod tests {
         assert!(out[p + 10..p + 160].iter().all(|&v| v == 0.0), "one partner only");
         // Goal: the log's last position, 80 m ahead of the start (step 10 → 90 at 10 m/s).
         assert!((out[3] - 80.0 / 50.0).abs() < 1e-4, "{}", out[3]);
+        // The whole episode is left at the start; 3/4 of it after 20 of 80 steps.
+        assert_eq!(out[5], 1.0);
+        let mut w = w;
+        for _ in 0..20 {
+            w.step(&[crate::world::dynamics::encode_action(0.0, 0.0)]);
+        }
+        write_obs(&w, 0, &layout, &mut out, &mut ObsScratch::default());
+        assert_eq!(out[5], 0.75);
         let r = layout.road_offset();
         assert!(out[r..].chunks(13).filter(|s| s.iter().any(|&v| v != 0.0)).all(|s| s[6..].iter().sum::<f32>() == 1.0));
     }

@@ -33,6 +33,13 @@ pub fn replay(logs: &ObjectLogs, obj: usize, k: usize, dv: f32, dt_steps: f32) -
     if !(EPISODE_START_STEP as f32..=(LOG_STEPS - 1) as f32).contains(&tau) {
         return None;
     }
+    log_at(logs, obj, tau, 1.0 + dv)
+}
+
+/// The log of object `obj` interpolated at log time `tau` (in log steps, `0 ≤ tau ≤ 90`),
+/// velocity scaled by `scale`. `None` unless both frames around `tau` are valid.
+#[inline]
+pub fn log_at(logs: &ObjectLogs, obj: usize, tau: f32, scale: f32) -> Option<ReplayState> {
     // τ ≥ 0 here, so the truncating cast is the floor.
     let i0 = tau as usize;
     let frac = tau - i0 as f32;
@@ -40,7 +47,6 @@ pub fn replay(logs: &ObjectLogs, obj: usize, k: usize, dv: f32, dt_steps: f32) -
     if !fa.valid {
         return None;
     }
-    let scale = 1.0 + dv;
     if frac == 0.0 || i0 + 1 >= LOG_STEPS {
         return Some(ReplayState { x: fa.x, y: fa.y, heading: fa.heading, vx: fa.vx * scale, vy: fa.vy * scale });
     }
