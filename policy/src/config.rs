@@ -16,11 +16,16 @@ pub struct PolicyConfig {
     pub hidden: usize,
     /// Width of the latent z_π that the actor and critic heads read (default 64).
     pub latent: usize,
+    /// Factored actor head (default false): 13 steering + 7 acceleration logits whose sums
+    /// are the 91 joint logits, so π(a) = π(steer)·π(accel) and what is learnt about one
+    /// steering bin holds for every acceleration. The 91-way joint distribution, its sampling,
+    /// log-probabilities and entropy are unchanged downstream.
+    pub factored_actions: bool,
 }
 
 impl Default for PolicyConfig {
     fn default() -> Self {
-        PolicyConfig { layout: ObsLayout::DEFAULT, hidden: 64, latent: 64 }
+        PolicyConfig { layout: ObsLayout::DEFAULT, hidden: 64, latent: 64, factored_actions: false }
     }
 }
 
@@ -67,7 +72,12 @@ mod tests {
 
     #[test]
     fn validate_reports_all() {
-        let c = PolicyConfig { layout: ObsLayout { num_partners: 0, num_roads: 5000 }, hidden: 0, latent: 64 };
+        let c = PolicyConfig {
+            layout: ObsLayout { num_partners: 0, num_roads: 5000 },
+            hidden: 0,
+            latent: 64,
+            factored_actions: false,
+        };
         match c.validate() {
             Err(PolicyError::Config(errs)) => assert_eq!(errs.len(), 3, "{errs:?}"),
             other => panic!("expected config error, got {other:?}"),

@@ -25,6 +25,7 @@ use tpsp_sim::rng::Rng;
 
 use crate::kernels::{SlotSpec, bias_tanh, slot_encode_groups};
 use crate::{NUM_ACTIONS, PolicyConfig, PolicyError, Result, init};
+use tpsp_sim::world::dynamics::{NUM_ACCEL, NUM_STEER, steer_of};
 
 /// What one forward pass returns.
 #[derive(Clone, Debug)]
@@ -45,6 +46,22 @@ pub(crate) struct ParamSpec {
     pub gain: Option<f64>,
 }
 
+/// Outputs of the actor head: 91 joint logits, or 13 + 7 factored ones.
+pub(crate) fn actor_outputs(cfg: &PolicyConfig) -> usize {
+    if cfg.factored_actions { NUM_STEER + NUM_ACCEL } else { NUM_ACTIONS }
+}
+
+/// The fixed `[13 + 7, 91]` 0/1 matrix that turns factored logits (steer 0..13, then accel
+/// 0..7) into joint ones: joint[a] = steer[a % 13] + accel[a / 13] (action = accel·13 + steer).
+fn expansion(device: &Device) -> Result<Tensor> {
+    let mut m = vec![0f32; (NUM_STEER + NUM_ACCEL) * NUM_ACTIONS];
+    for a in 0..NUM_ACTIONS {
+        m[(a % NUM_STEER) * NUM_ACTIONS + a] = 1.0;
+        m[(NUM_STEER + a / NUM_STEER) * NUM_ACTIONS + a] = 1.0;
+    }
+    Ok(Tensor::from_vec(m, (NUM_STEER + NUM_ACCEL, NUM_ACTIONS), device)?)
+}
+
 /// Every parameter of π_θ for `cfg`, in a fixed order (also the order of seeded init streams).
 pub(crate) fn param_specs(cfg: &PolicyConfig) -> Vec<ParamSpec> {
     let (h, l) = (cfg.hidden, cfg.latent);
@@ -54,7 +71,7 @@ pub(crate) fn param_specs(cfg: &PolicyConfig) -> Vec<ParamSpec> {
         ("partner.weight", "partner.bias", h, ObsLayout::PARTNER_DIM, sqrt2),
         ("road.weight", "road.bias", h, ObsLayout::ROAD_DIM, sqrt2),
         ("fuse.weight", "fuse.bias", l, cfg.fused_dim(), sqrt2),
-        ("actor.weight", "actor.bias", NUM_ACTIONS, l, 0.01),
+        ("actor.weight", "actor.bias", actor_outputs(cfg), l, 0.01),
         ("critic.weight", "critic.bias", 1, l, 1.0),
     ];
     layers
@@ -85,6 +102,8 @@ pub struct Policy {
     fuse: (Tensor, Tensor),
     actor: Linear,
     critic: Linear,
+    /// Factored head: the expansion to joint logits ([`expansion`]).
+    expand: Option<Tensor>,
 }
 
 impl std::fmt::Debug for Policy {
@@ -124,12 +143,38 @@ impl Policy {
             partner: pair("partner", h, ObsLayout::PARTNER_DIM)?,
             road: pair("road", h, ObsLayout::ROAD_DIM)?,
             fuse: pair("fuse", l, cfg.fused_dim())?,
-            actor: lin("actor", l, NUM_ACTIONS)?,
+            actor: lin("actor", l, actor_outputs(&cfg))?,
             critic: lin("critic", l, 1)?,
+            expand: if cfg.factored_actions { Some(expansion(device)?) } else { None },
             cfg,
             device: device.clone(),
             varmap,
         })
+    }
+
+    /// Start the actor from an action prior instead of the uniform one: the actor bias becomes
+    /// logit(a) = −½·(steer(a)/`steer_std_rad`)², so a fresh policy steers mostly straight and
+    /// draws every acceleration alike (*ours*, `learner.steer_prior_rad`). Random steering over
+    /// ±0.6 rad leaves the road within about a second, so a uniform start spends its early
+    /// episodes off-road. The prior only shifts the logits; learning can undo it.
+    pub fn set_steer_prior(&self, steer_std_rad: f32) -> Result<()> {
+        if !(steer_std_rad > 0.0 && steer_std_rad.is_finite()) {
+            return Err(PolicyError::Shape(format!("steer prior std must be positive, got {steer_std_rad}")));
+        }
+        let prior = |steer: f32| -0.5 * (steer / steer_std_rad) * (steer / steer_std_rad);
+        let bias: Vec<f32> = if self.cfg.factored_actions {
+            // Steering logits carry the prior; acceleration logits stay 0.
+            (0..NUM_STEER).map(|i| prior(steer_of(i))).chain(std::iter::repeat_n(0.0, NUM_ACCEL)).collect()
+        } else {
+            (0..NUM_ACTIONS as u16).map(|a| prior(tpsp_sim::world::dynamics::decode_action(a).1)).collect()
+        };
+        let n = bias.len();
+        let t = Tensor::from_vec(bias, n, &self.device)?;
+        let vars = self.varmap.data().lock().map_err(|_| PolicyError::Poisoned)?;
+        match vars.get("actor.bias") {
+            Some(v) => Ok(v.set(&t)?),
+            None => Err(PolicyError::Shape("the policy has no actor.bias".into())),
+        }
     }
 
     /// The network shape.
@@ -191,7 +236,11 @@ impl Policy {
         let b_enc = Tensor::cat(&[&t(&self.ego.1), &t(&self.partner.1), &t(&self.road.1)], 0)?;
         let fused = slot_encode_groups(obs, &w_enc, &b_enc, &[ego_spec, partner_spec, road_spec])?;
         let latent = bias_tanh(&fused.matmul(&t(&self.fuse.0).t()?)?, &t(&self.fuse.1))?;
-        let logits = l(&self.actor).forward(&latent)?;
+        let head = l(&self.actor).forward(&latent)?;
+        let logits = match &self.expand {
+            Some(m) => head.matmul(m)?,
+            None => head,
+        };
         let value = l(&self.critic).forward(&latent)?.squeeze(1)?;
         Ok(PolicyOutput { logits, value, latent })
     }
@@ -202,7 +251,12 @@ pub(crate) mod tests {
     use super::*;
 
     pub(crate) fn tiny_cfg() -> PolicyConfig {
-        PolicyConfig { layout: ObsLayout { num_partners: 3, num_roads: 4 }, hidden: 8, latent: 5 }
+        PolicyConfig {
+            layout: ObsLayout { num_partners: 3, num_roads: 4 },
+            hidden: 8,
+            latent: 5,
+            factored_actions: false,
+        }
     }
 
     /// Random observations with some partner / road slots zero-padded.
@@ -341,6 +395,33 @@ pub(crate) mod tests {
             assert!((one.1[0] - all.1[r]).abs() < 1e-6);
             let row = &all.0[r * NUM_ACTIONS..(r + 1) * NUM_ACTIONS];
             assert!(one.0.iter().zip(row).all(|(a, b)| (a - b).abs() < 1e-6), "row {r} differs");
+        }
+    }
+
+    #[test]
+    fn factored_head_is_a_product_of_steering_and_acceleration() {
+        let cfg = PolicyConfig { factored_actions: true, ..tiny_cfg() };
+        let p = Policy::new(cfg, 7, &Device::Cpu).unwrap();
+        assert_eq!(p.num_params(), Policy::new(tiny_cfg(), 7, &Device::Cpu).unwrap().num_params() - 71 * (5 + 1));
+        p.set_steer_prior(0.15).unwrap();
+        let obs = random_obs(&cfg.layout, 3, 9);
+        let (logits, _, _) = out_vec(&p, &obs, 3);
+        // log π(a) = log π(steer) + log π(accel): the joint log-softmax of each row equals the
+        // sum of the two marginal log-softmaxes.
+        let lsm = |v: &[f32]| -> Vec<f64> {
+            let m = v.iter().cloned().fold(f32::MIN, f32::max) as f64;
+            let z: f64 = v.iter().map(|&x| (x as f64 - m).exp()).sum();
+            v.iter().map(|&x| x as f64 - m - z.ln()).collect()
+        };
+        for row in logits.chunks(NUM_ACTIONS) {
+            let joint = lsm(row);
+            // Steering marginal: logits of accel 0 differ from the steer logits by a constant.
+            let steer = lsm(&row[..NUM_STEER]);
+            let accel = lsm(&(0..NUM_ACCEL).map(|k| row[k * NUM_STEER]).collect::<Vec<_>>());
+            for a in 0..NUM_ACTIONS {
+                let want = steer[a % NUM_STEER] + accel[a / NUM_STEER];
+                assert!((joint[a] - want).abs() < 1e-5, "action {a}: {} vs {want}", joint[a]);
+            }
         }
     }
 }
