@@ -5,6 +5,8 @@
 use serde::Serialize;
 use tpsp_policy::Policy;
 use tpsp_sim::SimConfig;
+use tpsp_sim::metrics::CollisionKind;
+use tpsp_sim::metrics::interval::{Interval, interval};
 use tpsp_sim::perturb::{Perturbation, apply};
 use tpsp_sim::rng::Rng;
 use tpsp_sim::source::SceneSource;
@@ -22,6 +24,10 @@ pub struct EvalEpisode {
     /// How the collision happened (stopped_ego, stopped_track, active_rear, active_front,
     /// active_lateral), if there was one.
     pub collision_kind: Option<tpsp_sim::metrics::CollisionKind>,
+    /// The collision was the ego's fault (NC's rule).
+    pub at_fault: bool,
+    /// The collision was with a pedestrian or cyclist.
+    pub collided_vru: bool,
     pub nc: f32,
     pub dac: f32,
     pub ttc: f32,
@@ -44,9 +50,32 @@ pub struct EvalReport {
     pub goal: f64,
     pub collision: f64,
     pub off_road: f64,
+    /// The collision split (percent of episodes): at fault, not at fault, with a vehicle,
+    /// with a pedestrian or cyclist, hit from behind or while stopped.
+    pub collision_at_fault: f64,
+    pub collision_not_at_fault: f64,
+    pub collision_vehicle: f64,
+    pub collision_vru: f64,
+    pub collision_rear_ended: f64,
     pub mean_return: f64,
     pub km: f64,
+    /// 95% bootstrap intervals over episodes of the headline metrics (percent).
+    pub intervals: EvalIntervals,
     pub per_episode: Vec<EvalEpisode>,
+}
+
+/// 95% percentile-bootstrap intervals over episodes ([`tpsp_sim::metrics::interval`]), in
+/// percent.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct EvalIntervals {
+    pub nc: Interval,
+    pub dac: Interval,
+    pub ttc: Interval,
+    pub ep: Interval,
+    pub goal: Interval,
+    pub collision: Interval,
+    pub collision_at_fault: Interval,
+    pub off_road: Interval,
 }
 
 impl EvalReport {
@@ -60,6 +89,20 @@ impl EvalReport {
         s.push_str(&format!(
             "  {:<7.1} {:<7.1} {:<7.1} {:<7.1} {:<7.1} {:<10.1} {:<9.1} {:.3}\n",
             self.nc, self.dac, self.ttc, self.ep, self.goal, self.collision, self.off_road, self.mean_return
+        ));
+        s.push_str(&format!(
+            "  collisions: at fault {:.1}, not at fault {:.1} (rear-ended {:.1}); vehicle {:.1}, VRU {:.1}\n",
+            self.collision_at_fault,
+            self.collision_not_at_fault,
+            self.collision_rear_ended,
+            self.collision_vehicle,
+            self.collision_vru
+        ));
+        let i = &self.intervals;
+        s.push_str(&format!(
+            "  95% bootstrap intervals: NC [{:.1}, {:.1}]  DAC [{:.1}, {:.1}]  TTC [{:.1}, {:.1}]  EP [{:.1}, {:.1}]  goal [{:.1}, {:.1}]  collision [{:.1}, {:.1}]  at-fault [{:.1}, {:.1}]  off-road [{:.1}, {:.1}]\n",
+            i.nc.lo, i.nc.hi, i.dac.lo, i.dac.hi, i.ttc.lo, i.ttc.hi, i.ep.lo, i.ep.hi, i.goal.lo, i.goal.hi,
+            i.collision.lo, i.collision.hi, i.collision_at_fault.lo, i.collision_at_fault.hi, i.off_road.lo, i.off_road.hi
         ));
         s
     }
@@ -78,14 +121,28 @@ pub fn evaluate(
     sim: SimConfig,
     threads: usize,
     sample: Option<u64>,
+    all_egos: bool,
 ) -> anyhow::Result<EvalReport> {
     anyhow::ensure!(episodes > 0, "--episodes must be ≥ 1");
     let mut starts = Vec::with_capacity(episodes);
-    for k in 0..episodes {
-        let idx = k % source.len();
-        let scene = source.get(idx)?;
-        starts.push((source.id(idx)?, apply(&scene, &Perturbation::ZERO)?));
+    if all_egos {
+        // Every controllable vehicle of every scene is the ego once.
+        for idx in 0..source.len() {
+            let scene = source.get(idx)?;
+            for j in (0..scene.objects.num_objects).filter(|&j| scene.controllable(j)) {
+                let variant = std::sync::Arc::new(scene.with_ego(j));
+                starts.push((variant.id.clone(), apply(&variant, &Perturbation::ZERO)?));
+            }
+        }
+        anyhow::ensure!(!starts.is_empty(), "no scene of {spec} has a controllable vehicle");
+    } else {
+        for k in 0..episodes {
+            let idx = k % source.len();
+            let scene = source.get(idx)?;
+            starts.push((source.id(idx)?, apply(&scene, &Perturbation::ZERO)?));
+        }
     }
+    let episodes = starts.len();
     let num_envs = episodes.min(32);
     // Env e runs episodes e, e + E, e + 2E, …; `running[e]` is the index of its current one.
     let mut running: Vec<usize> = vec![0; num_envs];
@@ -128,6 +185,8 @@ pub fn evaluate(
                 collided: f.collided,
                 off_road: f.off_road,
                 collision_kind: m.collision_kind,
+                at_fault: f.collided && m.at_fault,
+                collided_vru: f.collided && m.collided_vru,
                 nc: m.nc,
                 dac: m.dac,
                 ttc: m.ttc,
@@ -139,6 +198,10 @@ pub fn evaluate(
     let out: Vec<EvalEpisode> = results.into_iter().flatten().collect();
     let n = out.len() as f64;
     let pct = |f: &dyn Fn(&EvalEpisode) -> f64| 100.0 * out.iter().map(f).sum::<f64>() / n;
+    let ci = |f: &dyn Fn(&EvalEpisode) -> f64| interval(&out.iter().map(f).collect::<Vec<_>>()).scaled(100.0);
+    let rear = |e: &EvalEpisode| {
+        matches!(e.collision_kind, Some(CollisionKind::ActiveRear | CollisionKind::StoppedEgo)) as u8 as f64
+    };
     Ok(EvalReport {
         policy_version,
         scenes: spec.to_string(),
@@ -151,6 +214,21 @@ pub fn evaluate(
         goal: pct(&|e| e.goal as u8 as f64),
         collision: pct(&|e| e.collided as u8 as f64),
         off_road: pct(&|e| e.off_road as u8 as f64),
+        collision_at_fault: pct(&|e| e.at_fault as u8 as f64),
+        collision_not_at_fault: pct(&|e| (e.collided && !e.at_fault) as u8 as f64),
+        collision_vehicle: pct(&|e| (e.collided && !e.collided_vru) as u8 as f64),
+        collision_vru: pct(&|e| e.collided_vru as u8 as f64),
+        collision_rear_ended: pct(&rear),
+        intervals: EvalIntervals {
+            nc: ci(&|e| e.nc as f64),
+            dac: ci(&|e| e.dac as f64),
+            ttc: ci(&|e| e.ttc as f64),
+            ep: ci(&|e| e.ep as f64),
+            goal: ci(&|e| e.goal as u8 as f64),
+            collision: ci(&|e| e.collided as u8 as f64),
+            collision_at_fault: ci(&|e| e.at_fault as u8 as f64),
+            off_road: ci(&|e| e.off_road as u8 as f64),
+        },
         mean_return: out.iter().map(|e| e.episode_return as f64).sum::<f64>() / n,
         km: out.iter().map(|e| e.km as f64).sum(),
         per_episode: out,
@@ -167,7 +245,7 @@ mod tests {
         let policy = Policy::new(PolicyConfig::default(), 3, &Device::Cpu).unwrap();
         let spec = "gen:*@700..710";
         let source = SceneSource::parse(spec).unwrap();
-        evaluate(&policy, 1, &source, spec, 10, SimConfig::default(), 1, sample).unwrap()
+        evaluate(&policy, 1, &source, spec, 10, SimConfig::default(), 1, sample, false).unwrap()
     }
 
     fn outcomes(r: &EvalReport) -> Vec<(u32, u32)> {

@@ -53,6 +53,16 @@ enum Cmd {
         /// Sample actions from the policy with this seed instead of taking the most likely one.
         #[arg(long)]
         sample: Option<u64>,
+        /// Background traffic: log (replay) | reactive (IDM along the logged paths).
+        #[arg(long, default_value = "log")]
+        traffic: String,
+        /// End the ego's episode when it goes off-road (as `sim.offroad_ends_episode`).
+        #[arg(long)]
+        offroad_ends_episode: bool,
+        /// Every controllable vehicle of every scene is the ego once (real scenes hold one
+        /// sdc each); --episodes is then ignored.
+        #[arg(long)]
+        all_egos: bool,
     },
 }
 
@@ -72,8 +82,9 @@ fn main() -> std::process::ExitCode {
     let phases = telemetry::init("info", telemetry::LogTo::Stdout);
     let result = match Cli::parse().cmd {
         Cmd::Run(args) => run(args, &phases),
-        Cmd::Eval { policy, scenes, episodes, out, obs, threads, sample } => {
-            eval(&policy, &scenes, episodes, out.as_deref(), &obs, threads, sample)
+        Cmd::Eval { policy, scenes, episodes, out, obs, threads, sample, traffic, offroad_ends_episode, all_egos } => {
+            let sim = (traffic.as_str(), offroad_ends_episode);
+            eval(&policy, &scenes, episodes, out.as_deref(), &obs, threads, sample, sim, all_egos)
         }
     };
     match result {
@@ -86,6 +97,7 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn eval(
     policy: &std::path::Path,
     scenes: &str,
@@ -94,15 +106,23 @@ fn eval(
     obs: &str,
     threads: usize,
     sample: Option<u64>,
+    (traffic, offroad_ends_episode): (&str, bool),
+    all_egos: bool,
 ) -> Result<()> {
+    let traffic = match traffic {
+        "log" => tpsp_sim::Traffic::Log,
+        "reactive" => tpsp_sim::Traffic::Reactive,
+        other => anyhow::bail!("unknown --traffic {other:?} (log | reactive)"),
+    };
     let layout =
         tpsp_sim::ObsLayout::preset(obs).with_context(|| format!("unknown --obs {obs:?} (default | gpudrive)"))?;
     let bytes = std::fs::read(policy).with_context(|| format!("reading {}", policy.display()))?;
     let (p, meta) = Policy::from_snapshot(&bytes, &layout, &Device::Cpu)
         .with_context(|| format!("loading {}", policy.display()))?;
     let source = SceneSource::parse(scenes)?;
-    let sim = tpsp_sim::SimConfig { obs: layout, ..Default::default() };
-    let report = tpsp_actor::eval::evaluate(&p, meta.policy_version, &source, scenes, episodes, sim, threads, sample)?;
+    let sim = tpsp_sim::SimConfig { obs: layout, traffic, offroad_ends_episode, ..Default::default() };
+    let report =
+        tpsp_actor::eval::evaluate(&p, meta.policy_version, &source, scenes, episodes, sim, threads, sample, all_egos)?;
     print!("{}", report.table());
     if let Some(path) = out {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
@@ -155,6 +175,9 @@ fn episode_summary(f: &FinishedEpisode, scene_id: &str, version: u64) -> v1::Epi
         ttc: m.ttc,
         ep: m.ep,
         km: m.km,
+        at_fault: f.collided && m.at_fault,
+        collided_vru: f.collided && m.collided_vru,
+        rear_ended: f.collided && m.rear_ended(),
     }
 }
 

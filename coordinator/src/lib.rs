@@ -6,6 +6,7 @@
 #![forbid(unsafe_code)]
 
 pub mod buffer;
+pub mod ladder;
 pub mod plot;
 pub mod rundir;
 pub mod server;

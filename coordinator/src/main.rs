@@ -17,6 +17,8 @@ use tpsp_proto::v1;
 use tpsp_sim::source::SceneSource;
 
 /// The embedded default run: full TPSP on generated scenes with the single_host preset.
+mod ladder_run;
+
 const DEFAULT_CONFIG: &str = include_str!("../../configs/tpsp.toml");
 
 #[derive(Parser, Debug)]
@@ -71,6 +73,32 @@ enum Cmd {
         /// Sample actions with this seed instead of taking the most likely one (greedy).
         #[arg(long)]
         sample: Option<u64>,
+        /// Background traffic: log | reactive (use the run's `sim.traffic`).
+        #[arg(long, default_value = "log")]
+        traffic: String,
+        /// End the ego's episode when it goes off-road (use the run's `sim.offroad_ends_episode`).
+        #[arg(long)]
+        offroad_ends_episode: bool,
+        /// Every controllable vehicle of every scene is the ego once (--episodes is ignored).
+        #[arg(long)]
+        all_egos: bool,
+    },
+    /// The learning ladder: train vanilla PPO on one scene per family, one real scene, 64
+    /// scenes and the held-out set, each with a stated budget, and print PASS/FAIL with the
+    /// figures (resumable: finished rungs are judged again, not retrained).
+    Ladder {
+        /// Ladder directory (default runs/ladder).
+        #[arg(long, default_value = "runs/ladder")]
+        out: PathBuf,
+        /// Only these rungs (comma-separated names, e.g. single-cut_in,train-64).
+        #[arg(long)]
+        rungs: Option<String>,
+        /// Budget of the held-out rung (default: the main job's run.env_steps).
+        #[arg(long)]
+        main_steps: Option<u64>,
+        /// Override one key in every rung, e.g. --set learner.lr=1e-4 (repeatable).
+        #[arg(long = "set")]
+        sets: Vec<String>,
     },
     /// Write PNG learning curves of a run directory to RUN_DIR/plots/.
     Plot { run_dir: PathBuf },
@@ -109,14 +137,32 @@ fn run() -> Result<()> {
             rt.block_on(up(config, sets, env_steps, run_dir, resume, serve_only, addr, no_eval))
         }
         Cmd::Stats { addr, watch, json } => rt.block_on(stats(addr, watch, json)),
-        Cmd::Eval { policy, scenes, episodes, out, sample } => {
+        Cmd::Eval { policy, scenes, episodes, out, sample, traffic, offroad_ends_episode, all_egos } => {
             let out = out.unwrap_or_else(|| {
                 policy.with_file_name(format!(
                     "eval-{}.json",
                     policy.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
                 ))
             });
-            run_eval(&policy, &scenes, episodes, &out, sample)
+            run_eval(
+                &policy,
+                &scenes,
+                episodes,
+                &out,
+                sample,
+                &EvalSim { traffic: &traffic, offroad_ends_episode, all_egos },
+            )
+        }
+        Cmd::Ladder { out, rungs, main_steps, sets } => {
+            let main_steps = match main_steps {
+                Some(n) => n,
+                None => RunConfig::from_layers(&[DEFAULT_CONFIG], &[])?.run.env_steps,
+            };
+            if ladder_run::ladder(&out, rungs.as_deref(), main_steps, &sets)? {
+                Ok(())
+            } else {
+                bail!("some rungs failed")
+            }
         }
         Cmd::Plot { run_dir } => {
             let (_, ranges) = tpsp_coordinator::plot::plot(&run_dir)?;
@@ -301,6 +347,11 @@ async fn up(
     let mut interrupted = false;
     let mut failure: Option<anyhow::Error> = None;
     let mut ctrl_c = Box::pin(tokio::signal::ctrl_c());
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let plain_every = Duration::from_secs(
+        std::env::var("TPSP_PROGRESS_S").ok().and_then(|v| v.parse().ok()).filter(|&s: &u64| s > 0).unwrap_or(30),
+    );
+    let run_started = Instant::now();
     loop {
         tokio::select! {
             _ = &mut ctrl_c => { interrupted = true; eprintln!("\ncoordinator: interrupted; stopping gracefully (final checkpoint)…"); }
@@ -335,7 +386,10 @@ async fn up(
             c.expire();
             (c.stats(), c.budget_reached())
         };
-        if last_print.elapsed() >= Duration::from_secs(2) {
+        // On a terminal, one line updated in place every 2 s; otherwise (a file, CI) a plain
+        // line every `TPSP_PROGRESS_S` seconds (default 30).
+        let every = if tty { Duration::from_secs(2) } else { plain_every };
+        if last_print.elapsed() >= every {
             last_print = Instant::now();
             let pert = match &st.perturber {
                 Some(p) => format!(
@@ -345,17 +399,36 @@ async fn up(
                 None if cfg.perturber.enabled => "  (perturber not reporting yet)".into(),
                 None => String::new(),
             };
-            eprint!(
-                "\rv{:<5} steps {:>10}/{budget}  sps {:>7.0}  return {:>7.3}  collision {:>5.1}%  off-road {:>5.1}%  goal {:>5.1}%  workers {}{pert}   ",
+            let (at_fault, entropy) = {
+                let c = svc.core();
+                let r = c.last_row();
+                (r.collision_at_fault, r.ppo.map(|p| p.entropy))
+            };
+            let elapsed = run_started.elapsed().as_secs_f64();
+            let eta = if st.env_steps > 0 && st.env_steps < budget {
+                format!("{:.0} s", elapsed * (budget - st.env_steps) as f64 / st.env_steps as f64)
+            } else {
+                "-".into()
+            };
+            let line = format!(
+                "v{:<5} steps {:>10}/{budget}  {:>4.0} s  ETA {eta:>6}  sps {:>7.0}  return {:>7.3}  collision {:>5.1}% (at fault {:>5.1}%)  off-road {:>5.1}%  goal {:>5.1}%  entropy {}  workers {}{pert}",
                 st.policy_version,
                 st.env_steps,
+                elapsed,
                 st.sps,
                 st.mean_return,
                 100.0 * st.collision_rate,
+                100.0 * at_fault,
                 100.0 * st.off_road_rate,
                 100.0 * st.goal_rate,
+                entropy.map_or_else(|| "-".to_string(), |h| format!("{h:.2}")),
                 st.workers.len()
             );
+            if tty {
+                eprint!("\r{line}   ");
+            } else {
+                eprintln!("{line}");
+            }
         }
         if done {
             eprintln!("\ncoordinator: step budget reached; stopping workers");
@@ -450,19 +523,94 @@ async fn up(
                     cfg.run.eval_episodes as usize,
                     &root.join("eval").join(format!("{label}{suffix}.json")),
                     sample,
+                    &EvalSim::of(&cfg),
                 )?;
             }
+        }
+        // The final policy on the real scenes, every vehicle as the ego once.
+        match real_scene_dir() {
+            Some(dir) => {
+                let policy = ckpt.join(format!("policy-v{v}.safetensors"));
+                eprintln!(
+                    "coordinator: evaluating the final policy on the real scenes in {} (every vehicle as ego)",
+                    dir.display()
+                );
+                let sim = EvalSim { all_egos: true, ..EvalSim::of(&cfg) };
+                run_eval(
+                    &policy,
+                    &format!("dir:{}", dir.display()),
+                    1,
+                    &root.join("eval").join("final-real.json"),
+                    None,
+                    &sim,
+                )?;
+            }
+            None => eprintln!(
+                "coordinator: no real scenes in $TPSP_DATA_DIR or ../shared/data/gpudrive_examples; skipping the real-scene evaluation"
+            ),
         }
     }
     Ok(())
 }
 
+/// The `--traffic` name of a traffic mode.
+fn traffic_name(t: tpsp_sim::Traffic) -> &'static str {
+    match t {
+        tpsp_sim::Traffic::Log => "log",
+        tpsp_sim::Traffic::Reactive => "reactive",
+    }
+}
+
+/// How `actor eval` simulates: the run's traffic mode and off-road rule, and whether every
+/// vehicle of a scene is an ego once.
+struct EvalSim<'a> {
+    traffic: &'a str,
+    offroad_ends_episode: bool,
+    all_egos: bool,
+}
+
+impl EvalSim<'_> {
+    fn of(cfg: &RunConfig) -> EvalSim<'static> {
+        EvalSim {
+            traffic: traffic_name(cfg.sim.traffic),
+            offroad_ends_episode: cfg.sim.offroad_ends_episode,
+            all_egos: false,
+        }
+    }
+}
+
+/// The real scenes evaluated at the end of a run: `$TPSP_DATA_DIR` or
+/// `../shared/data/gpudrive_examples`, where it holds scene files.
+fn real_scene_dir() -> Option<PathBuf> {
+    let dir = std::env::var_os("TPSP_DATA_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("../shared/data/gpudrive_examples"));
+    let has_scene = std::fs::read_dir(&dir)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .any(|e| e.path().is_file() && e.path().extension().is_some_and(|x| x == "json"));
+    if has_scene { std::fs::canonicalize(dir).ok() } else { None }
+}
+
 /// Run `actor eval` as a child process, its table on our stdout.
-fn run_eval(policy: &Path, scenes: &str, episodes: usize, out: &Path, sample: Option<u64>) -> Result<()> {
+fn run_eval(
+    policy: &Path,
+    scenes: &str,
+    episodes: usize,
+    out: &Path,
+    sample: Option<u64>,
+    sim: &EvalSim<'_>,
+) -> Result<()> {
     let actor = sibling_binary("actor");
     let mut cmd = std::process::Command::new(&actor);
     cmd.args(["eval", "--policy"]).arg(policy);
-    cmd.args(["--scenes", scenes, "--episodes", &episodes.to_string(), "--out"]).arg(out);
+    cmd.args(["--scenes", scenes, "--episodes", &episodes.to_string(), "--traffic", sim.traffic, "--out"]).arg(out);
+    if sim.offroad_ends_episode {
+        cmd.arg("--offroad-ends-episode");
+    }
+    if sim.all_egos {
+        cmd.arg("--all-egos");
+    }
     if let Some(seed) = sample {
         cmd.args(["--sample", &seed.to_string()]);
     }

@@ -12,6 +12,8 @@ pub const PLOTTED: &[&str] = &[
     "return",
     "goal_rate",
     "collision_rate",
+    "collision_at_fault",
+    "collision_rear_ended",
     "off_road_rate",
     "nc",
     "dac",
@@ -23,6 +25,10 @@ pub const PLOTTED: &[&str] = &[
     "lambda",
     "buffer_size",
     "p_buffer",
+    "entropy",
+    "value_loss",
+    "approx_kl",
+    "explained_variance",
 ];
 
 /// `perturber.csv` columns drawn (as `perturber_<column>.png`), by G_φ batch.

@@ -33,6 +33,22 @@ pub const METRICS_COLUMNS: &[&str] = &[
     "selected_pedestrian",
     "selected_cyclist",
     "delta_xi_hist",
+    "collision_at_fault",
+    "collision_not_at_fault",
+    "collision_vehicle",
+    "collision_vru",
+    "collision_rear_ended",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clipfrac",
+    "explained_variance",
+    "grad_norm",
+    "lr",
+    "dropped_stale",
+    "dropped_bad",
+    "learner_samples_per_s",
 ];
 
 /// One `metrics.csv` row.
@@ -58,6 +74,15 @@ pub struct MetricsRow {
     /// |B| and p_B (0 without a perturber).
     pub buffer_size: u64,
     pub p_buffer: f64,
+    /// Collision split, as rates over the episodes: at fault (NC's rule) and not, with a
+    /// vehicle, with a pedestrian or cyclist, and hit from behind or while stopped.
+    pub collision_at_fault: f64,
+    pub collision_vehicle: f64,
+    pub collision_vru: f64,
+    pub collision_rear_ended: f64,
+    /// The PPO update that trained on this version's samples (`None` before the first, or
+    /// when the learner is frozen).
+    pub ppo: Option<tpsp_proto::v1::PpoStats>,
 }
 
 /// The perturber's part of a `metrics.csv` row.
@@ -83,7 +108,7 @@ impl MetricsRow {
         // Rates over zero episodes are unknown, not zero: leave them empty.
         let rate = |v: f64| if self.episodes == 0 { String::new() } else { format!("{v:.6}") };
         format!(
-            "{},{},{:.4},{:.1},{},{},{},{},{},{},{},{},{},{:.2},{}\n",
+            "{},{},{:.4},{:.1},{},{},{},{},{},{},{},{},{},{:.2},{},{},{},{},{},{},{}\n",
             self.version,
             self.env_steps,
             self.km,
@@ -98,8 +123,34 @@ impl MetricsRow {
             rate(self.ttc),
             rate(self.ep),
             self.elapsed_s,
-            self.perturber_csv()
+            self.perturber_csv(),
+            rate(self.collision_at_fault),
+            rate(self.collision_rate - self.collision_at_fault),
+            rate(self.collision_vehicle),
+            rate(self.collision_vru),
+            rate(self.collision_rear_ended),
+            self.ppo_csv()
         )
+    }
+
+    fn ppo_csv(&self) -> String {
+        match &self.ppo {
+            None => ",,,,,,,,,,".to_string(),
+            Some(p) => format!(
+                "{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:e},{},{},{:.1}",
+                p.policy_loss,
+                p.value_loss,
+                p.entropy,
+                p.approx_kl,
+                p.clipfrac,
+                p.explained_variance,
+                p.grad_norm,
+                p.lr,
+                p.dropped_stale,
+                p.dropped_bad,
+                p.samples_per_s
+            ),
+        }
     }
 
     fn perturber_csv(&self) -> String {

@@ -114,7 +114,10 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
                 first.total_bytes
             )));
         }
-        let (version, env_steps, total) = (first.version, first.env_steps, first.total_bytes);
+        if let Some(p) = &first.ppo {
+            check_ppo_stats(p)?;
+        }
+        let (version, env_steps, total, ppo) = (first.version, first.env_steps, first.total_bytes, first.ppo);
         let mut bytes = Vec::with_capacity(first.total_bytes as usize);
         let mut chunk = Some(first);
         while let Some(c) = chunk.take() {
@@ -131,7 +134,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
             return Err(Status::invalid_argument(format!("total_bytes: announced {total}, received {}", bytes.len())));
         }
         let mut c = self.core();
-        c.publish(Snapshot { version, env_steps, bytes: Arc::new(bytes) }).map_err(Status::invalid_argument)?;
+        c.publish(Snapshot { version, env_steps, bytes: Arc::new(bytes), ppo }).map_err(Status::invalid_argument)?;
         drop(c);
         self.policy_tx.send_replace(v1::PolicyVersion { version, env_steps });
         tracing::info!(version, "policy published");
@@ -169,6 +172,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
                     offset: (i * POLICY_CHUNK_BYTES) as u64,
                     data: d.to_vec(),
                     env_steps: snap.env_steps,
+                    ppo: None,
                 })
             })
             .collect();
@@ -316,6 +320,28 @@ fn check_perturber_stats(s: &v1::PerturberStats) -> Result<(), String> {
     }
     if s.mode.len() > 32 {
         return Err("mode: at most 32 bytes".into());
+    }
+    Ok(())
+}
+
+/// A publisher's PPO diagnostics must be finite numbers (they go into `metrics.csv`).
+fn check_ppo_stats(p: &v1::PpoStats) -> Result<(), Status> {
+    let fields = [
+        ("policy_loss", p.policy_loss as f64),
+        ("value_loss", p.value_loss as f64),
+        ("entropy", p.entropy as f64),
+        ("approx_kl", p.approx_kl as f64),
+        ("clipfrac", p.clipfrac as f64),
+        ("explained_variance", p.explained_variance as f64),
+        ("grad_norm", p.grad_norm as f64),
+        ("lr", p.lr),
+        ("samples_per_s", p.samples_per_s),
+    ];
+    for (name, v) in fields {
+        // Explained variance is NaN when the returns have no variance; allow that one.
+        if !v.is_finite() && !(name == "explained_variance" && v.is_nan()) {
+            return Err(Status::invalid_argument(format!("ppo.{name}: must be finite, got {v}")));
+        }
     }
     Ok(())
 }

@@ -29,6 +29,8 @@ pub struct Snapshot {
     pub version: u64,
     pub env_steps: u64,
     pub bytes: Arc<Vec<u8>>,
+    /// The PPO update that produced it, as the learner reported it.
+    pub ppo: Option<v1::PpoStats>,
 }
 
 /// Sums over the episodes reported since the last published version.
@@ -43,6 +45,9 @@ pub struct EpisodeAgg {
     pub dac: f64,
     pub ttc: f64,
     pub ep: f64,
+    pub at_fault: u64,
+    pub vru: u64,
+    pub rear_ended: u64,
 }
 
 impl EpisodeAgg {
@@ -56,6 +61,9 @@ impl EpisodeAgg {
         self.dac += e.dac as f64;
         self.ttc += e.ttc as f64;
         self.ep += e.ep as f64;
+        self.at_fault += e.at_fault as u64;
+        self.vru += e.collided_vru as u64;
+        self.rear_ended += e.rear_ended as u64;
     }
     fn mean(&self, v: f64) -> f64 {
         if self.episodes == 0 { 0.0 } else { v / self.episodes as f64 }
@@ -231,6 +239,11 @@ impl Core {
         }
     }
 
+    /// The latest `metrics.csv` row that had episodes to speak for.
+    pub fn last_row(&self) -> &MetricsRow {
+        &self.last_row
+    }
+
     pub fn latest_version(&self) -> u64 {
         self.policies.keys().next_back().copied().unwrap_or(0)
     }
@@ -242,7 +255,8 @@ impl Core {
             return Err(format!("version: {} is not newer than the latest {latest}", snap.version));
         }
         if latest > 0 {
-            self.close_version(latest);
+            // The update that made this snapshot trained on the latest version's samples.
+            self.close_version(latest, snap.ppo);
         }
         self.version_started = Instant::now();
         self.version_env_steps = self.env_steps;
@@ -254,7 +268,7 @@ impl Core {
         Ok(())
     }
 
-    fn close_version(&mut self, version: u64) {
+    fn close_version(&mut self, version: u64, ppo: Option<v1::PpoStats>) {
         let dt = self.version_started.elapsed().as_secs_f64().max(1e-9);
         let a = self.agg;
         let row = MetricsRow {
@@ -275,6 +289,11 @@ impl Core {
             perturber: self.perturber_row(),
             buffer_size: self.buffer.as_ref().map_or(0, |b| b.len() as u64),
             p_buffer: self.p_buffer() as f64,
+            collision_at_fault: a.mean(a.at_fault as f64),
+            collision_vehicle: a.mean((a.collided - a.vru) as f64),
+            collision_vru: a.mean(a.vru as f64),
+            collision_rear_ended: a.mean(a.rear_ended as f64),
+            ppo,
         };
         self.pagg = PerturberAgg::default();
         if let Some(rd) = &self.rundir
@@ -409,7 +428,7 @@ impl Core {
     pub fn finish(&mut self) {
         let v = self.latest_version();
         if v > 0 {
-            self.close_version(v);
+            self.close_version(v, None);
         }
     }
 }

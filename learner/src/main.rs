@@ -85,7 +85,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     std::fs::create_dir_all(&ckpt_dir)?;
 
     // Policy and optimizer: from the latest checkpoint, or fresh from the run seed.
-    let pcfg = PolicyConfig { layout, ..PolicyConfig::default() };
+    let pcfg = PolicyConfig { layout, factored_actions: l.factored_actions, ..PolicyConfig::default() };
     let (policy, mut version, mut env_steps) = match latest_checkpoint(&ckpt_dir) {
         Some(v) => {
             let bytes = std::fs::read(ckpt_dir.join(format!("policy-v{v}.safetensors")))?;
@@ -103,7 +103,13 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             tracing::info!(from = %l.init_policy, from_version = meta.policy_version, "initial weights loaded");
             (p, 1, 0)
         }
-        None => (Policy::new(pcfg, cfg.run.seed, &device)?, 1, 0),
+        None => {
+            let p = Policy::new(pcfg, cfg.run.seed, &device)?;
+            if l.steer_prior_rad > 0.0 {
+                p.set_steer_prior(l.steer_prior_rad)?;
+            }
+            (p, 1, 0)
+        }
     };
     let named: Vec<(String, candle_core::Var)> = policy
         .varmap()
@@ -135,12 +141,17 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             }
         });
     }
-    let publish = |client: &mut CoordinatorClient, policy: &Policy, version: u64, env_steps: u64| -> Result<()> {
+    let publish = |client: &mut CoordinatorClient,
+                   policy: &Policy,
+                   version: u64,
+                   env_steps: u64,
+                   ppo: Option<v1::PpoStats>|
+     -> Result<()> {
         let bytes = policy.to_snapshot(&SnapshotMeta { policy_version: version, env_steps })?;
-        rt.block_on(tpsp_proto::client::publish_policy(client, version, env_steps, &bytes))?;
+        rt.block_on(tpsp_proto::client::publish_policy(client, version, env_steps, &bytes, ppo))?;
         Ok(())
     };
-    publish(&mut client, &policy, version, env_steps)?;
+    publish(&mut client, &policy, version, env_steps, None)?;
     tracing::info!(version, "published the initial policy");
     if version == 1 {
         // The untrained policy, kept for the before/after evaluation.
@@ -162,6 +173,8 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let mut batch = Batch::default();
     let mut batcher = Batcher::default();
     let (mut dropped_bad, mut dropped_stale) = (0u64, 0u64);
+    // The counts already reported with a published version.
+    let (mut dropped_bad_reported, mut dropped_stale_reported) = (0u64, 0u64);
     let (mut chunk_version_min, mut chunk_version_max) = (u64::MAX, 0u64);
     let loop_start = phases.wall();
     while !stop.load(Ordering::SeqCst) && !sub.termination_requested() {
@@ -197,8 +210,29 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         env_steps += batch.len() as u64;
         let t1 = Instant::now();
         let update_span = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.update").entered();
+        let mut ppo_stats = None;
+        let (stale_before, bad_before) = (dropped_stale_reported, dropped_bad_reported);
+        if l.anneal_lr {
+            // The share of the budget left before this batch; never quite 0.
+            let left = 1.0 - (env_steps - batch.len() as u64) as f64 / cfg.run.env_steps.max(1) as f64;
+            opt.cfg.lr = l.lr * left.clamp(0.02, 1.0);
+        }
         if !l.frozen {
             let st = update(&policy, &mut opt, &batch, &ppo, &mut rng, &device)?;
+            ppo_stats = Some(v1::PpoStats {
+                policy_loss: st.policy_loss,
+                value_loss: st.value_loss,
+                entropy: st.entropy,
+                approx_kl: st.approx_kl,
+                clipfrac: st.clipfrac,
+                explained_variance: st.explained_variance,
+                grad_norm: st.grad_norm,
+                lr: opt.cfg.lr,
+                dropped_stale: dropped_stale - stale_before,
+                dropped_bad: dropped_bad - bad_before,
+                samples_per_s: (batch.len() * ppo.epochs) as f64 / t1.elapsed().as_secs_f64().max(1e-9),
+            });
+            (dropped_stale_reported, dropped_bad_reported) = (dropped_stale, dropped_bad);
             tracing::info!(
                 version,
                 samples = batch.len(),
@@ -236,7 +270,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         version += 1;
         {
             let _publish = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.publish").entered();
-            publish(&mut client, &policy, version, env_steps)?;
+            publish(&mut client, &policy, version, env_steps, ppo_stats)?;
         }
         if version % l.checkpoint_every.max(1) == 0 {
             save_checkpoint(&ckpt_dir, &policy, &opt, &SnapshotMeta { policy_version: version, env_steps })?;

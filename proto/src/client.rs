@@ -91,6 +91,7 @@ pub async fn publish_policy(
     version: u64,
     env_steps: u64,
     bytes: &[u8],
+    ppo: Option<v1::PpoStats>,
 ) -> Result<u64, ClientError> {
     let total = bytes.len() as u64;
     let chunks: Vec<v1::PolicyChunk> = bytes
@@ -102,6 +103,7 @@ pub async fn publish_policy(
             offset: (i * CHUNK_BYTES) as u64,
             data: d.to_vec(),
             env_steps,
+            ppo: if i == 0 { ppo } else { None },
         })
         .collect();
     let reply = client.publish_policy(tokio_stream::iter(chunks)).await?;

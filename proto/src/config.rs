@@ -72,6 +72,9 @@ pub struct LearnerSection {
     pub epochs: u32,
     /// AdamW learning rate (default 3e-4).
     pub lr: f64,
+    /// Anneal the learning rate linearly from `lr` towards 0 over `run.env_steps`, as
+    /// CleanRL's PPO does (default false).
+    pub anneal_lr: bool,
     /// AdamW weight decay (default 0.0).
     pub weight_decay: f64,
     /// PPO clip ε (default 0.2).
@@ -97,6 +100,12 @@ pub struct LearnerSection {
     pub init_policy: String,
     /// Learner compute threads (default 2).
     pub threads: u32,
+    /// π_θ's actor head is factored into 13 steering and 7 acceleration logits (default false:
+    /// one logit per each of the 91 joint actions; see `PolicyConfig::factored_actions`).
+    pub factored_actions: bool,
+    /// A fresh policy starts from a steering prior: actor bias −½(steer/σ)² with this σ in rad
+    /// (default 0: the uniform start of an orthogonal init; see `Policy::set_steer_prior`).
+    pub steer_prior_rad: f32,
 }
 
 impl Default for LearnerSection {
@@ -106,6 +115,7 @@ impl Default for LearnerSection {
             minibatch_size: 4_096,
             epochs: 2,
             lr: 3e-4,
+            anneal_lr: false,
             weight_decay: 0.0,
             clip: 0.2,
             gamma: 0.99,
@@ -118,6 +128,8 @@ impl Default for LearnerSection {
             frozen: false,
             init_policy: String::new(),
             threads: 2,
+            steer_prior_rad: 0.0,
+            factored_actions: false,
         }
     }
 }
@@ -387,6 +399,9 @@ impl RunConfig {
         }
         if l.threads == 0 {
             e.push("learner.threads must be ≥ 1".into());
+        }
+        if !(l.steer_prior_rad >= 0.0 && l.steer_prior_rad.is_finite()) {
+            e.push(format!("learner.steer_prior_rad must be ≥ 0 (0 = off), got {}", l.steer_prior_rad));
         }
         if self.coordinator.addr.parse::<std::net::SocketAddr>().is_err() {
             e.push(format!("coordinator.addr must be host:port, got {:?}", self.coordinator.addr));

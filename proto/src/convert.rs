@@ -190,6 +190,12 @@ pub struct EpisodeReport {
     pub ep: f32,
     /// Distance driven, km, in [0, [`MAX_EPISODE_KM`]].
     pub km: f32,
+    /// The collision was the ego's fault (implies `collided`).
+    pub at_fault: bool,
+    /// The collision was with a pedestrian or cyclist (implies `collided`).
+    pub collided_vru: bool,
+    /// The ego was hit from behind or while stopped (implies `collided`).
+    pub rear_ended: bool,
 }
 
 impl TryFrom<v1::EpisodeSummary> for EpisodeReport {
@@ -221,6 +227,16 @@ impl TryFrom<v1::EpisodeSummary> for EpisodeReport {
         if !(0.0..=MAX_EPISODE_KM).contains(&km) {
             return Err(FieldError::new("km", format!("must be in [0, {MAX_EPISODE_KM}], got {km}")));
         }
+        if (ep.at_fault || ep.collided_vru || ep.rear_ended) && !ep.collided {
+            let field = if ep.at_fault {
+                "at_fault"
+            } else if ep.collided_vru {
+                "collided_vru"
+            } else {
+                "rear_ended"
+            };
+            return Err(FieldError::new(field, "is set on an episode without a collision"));
+        }
         Ok(Self {
             policy_version: ep.policy_version,
             episode_return,
@@ -234,6 +250,9 @@ impl TryFrom<v1::EpisodeSummary> for EpisodeReport {
             ttc: unit_interval("ttc", ep.ttc)?,
             ep: unit_interval("ep", ep.ep)?,
             km,
+            at_fault: ep.at_fault,
+            collided_vru: ep.collided_vru,
+            rear_ended: ep.rear_ended,
             scene_id: ep.scene_id,
         })
     }
@@ -255,6 +274,9 @@ impl From<EpisodeReport> for v1::EpisodeSummary {
             ttc: ep.ttc,
             ep: ep.ep,
             km: ep.km,
+            at_fault: ep.at_fault,
+            collided_vru: ep.collided_vru,
+            rear_ended: ep.rear_ended,
         }
     }
 }

@@ -17,6 +17,9 @@ fn episode() -> v1::EpisodeSummary {
         ttc: 0.0,
         ep: 0.75,
         km: 0.42,
+        at_fault: false,
+        collided_vru: false,
+        rear_ended: false,
     }
 }
 
@@ -55,6 +58,9 @@ fn episode_rejections_name_the_field() {
         ("km", v1::EpisodeSummary { km: -1.0, ..episode() }),
         ("km", v1::EpisodeSummary { km: f32::NAN, ..episode() }),
         ("km", v1::EpisodeSummary { km: 5_000.0, ..episode() }),
+        ("at_fault", v1::EpisodeSummary { at_fault: true, ..episode() }),
+        ("collided_vru", v1::EpisodeSummary { collided_vru: true, ..episode() }),
+        ("rear_ended", v1::EpisodeSummary { rear_ended: true, ..episode() }),
     ];
     for (field, summary) in cases {
         assert_eq!(field_of(EpisodeReport::try_from(summary.clone())), field, "{summary:?}");
