@@ -339,7 +339,8 @@ fn check_ppo_stats(p: &v1::PpoStats) -> Result<(), Status> {
     ];
     for (name, v) in fields {
         // Explained variance is NaN when the returns have no variance; allow that one.
-        if !v.is_finite() && !(name == "explained_variance" && v.is_nan()) {
+        let allowed_nan = name == "explained_variance" && v.is_nan();
+        if !(v.is_finite() || allowed_nan) {
             return Err(Status::invalid_argument(format!("ppo.{name}: must be finite, got {v}")));
         }
     }
