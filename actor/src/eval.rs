@@ -199,9 +199,7 @@ pub fn evaluate(
     let n = out.len() as f64;
     let pct = |f: &dyn Fn(&EvalEpisode) -> f64| 100.0 * out.iter().map(f).sum::<f64>() / n;
     let ci = |f: &dyn Fn(&EvalEpisode) -> f64| interval(&out.iter().map(f).collect::<Vec<_>>()).scaled(100.0);
-    let rear = |e: &EvalEpisode| {
-        matches!(e.collision_kind, Some(CollisionKind::ActiveRear | CollisionKind::StoppedEgo)) as u8 as f64
-    };
+    let rear = |e: &EvalEpisode| e.collision_kind.is_some_and(CollisionKind::is_rear_end) as u8 as f64;
     let intervals = EvalIntervals {
         nc: ci(&|e| e.nc as f64),
         dac: ci(&|e| e.dac as f64),

@@ -109,11 +109,8 @@ fn eval(
     (traffic, offroad_ends_episode): (&str, bool),
     all_egos: bool,
 ) -> Result<()> {
-    let traffic = match traffic {
-        "log" => tpsp_sim::Traffic::Log,
-        "reactive" => tpsp_sim::Traffic::Reactive,
-        other => anyhow::bail!("unknown --traffic {other:?} (log | reactive)"),
-    };
+    let traffic =
+        tpsp_sim::Traffic::parse(traffic).with_context(|| format!("unknown --traffic {traffic:?} (log | reactive)"))?;
     let layout =
         tpsp_sim::ObsLayout::preset(obs).with_context(|| format!("unknown --obs {obs:?} (default | gpudrive)"))?;
     let bytes = std::fs::read(policy).with_context(|| format!("reading {}", policy.display()))?;

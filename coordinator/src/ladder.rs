@@ -86,9 +86,9 @@ pub fn rungs(real_scene: Option<&str>, main_steps: u64) -> Vec<Rung> {
         env_steps: SINGLE_SCENE_STEPS,
         pass: vec![Bound::AtLeast("goal", 100.0), Bound::AtMost("collision", 0.0)],
     };
-    let mut v: Vec<Rung> = ["car_following", "cut_in", "merge", "intersection", "pedestrian_crossing"]
+    let mut v: Vec<Rung> = tpsp_sim::generate::Family::ALL
         .iter()
-        .map(|f| single(&format!("single-{f}"), format!("gen:{f}@3..4")))
+        .map(|f| single(&format!("single-{}", f.as_str()), format!("gen:{}@3..4", f.as_str())))
         .collect();
     if let Some(path) = real_scene {
         v.push(single("single-real", format!("dir:{path}")));

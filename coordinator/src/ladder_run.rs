@@ -13,18 +13,9 @@ use tpsp_coordinator::supervisor::sibling_binary;
 /// The config every rung layers its scenes and budget over.
 const VANILLA_CONFIG: &str = include_str!("../../configs/vanilla_ppo.toml");
 
-/// The first real scene file, from `$TPSP_DATA_DIR` or `../shared/data/gpudrive_examples`.
+/// The first real scene file ([`tpsp_sim::source::real_scene_files`]), as an absolute path.
 fn real_scene() -> Option<PathBuf> {
-    let dir = std::env::var_os("TPSP_DATA_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("../shared/data/gpudrive_examples"));
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .ok()?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file() && p.extension().is_some_and(|e| e == "json"))
-        .collect();
-    files.sort();
-    files.into_iter().next().and_then(|p| std::fs::canonicalize(p).ok())
+    tpsp_sim::source::real_scene_files().into_iter().next().and_then(|p| std::fs::canonicalize(p).ok())
 }
 
 /// Run the ladder into `out`; `only` selects rungs by name. Returns whether every rung passed.

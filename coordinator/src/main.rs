@@ -553,14 +553,6 @@ async fn up(
     Ok(())
 }
 
-/// The `--traffic` name of a traffic mode.
-fn traffic_name(t: tpsp_sim::Traffic) -> &'static str {
-    match t {
-        tpsp_sim::Traffic::Log => "log",
-        tpsp_sim::Traffic::Reactive => "reactive",
-    }
-}
-
 /// How `actor eval` simulates: the run's traffic mode and off-road rule, and whether every
 /// vehicle of a scene is an ego once.
 struct EvalSim<'a> {
@@ -572,24 +564,20 @@ struct EvalSim<'a> {
 impl EvalSim<'_> {
     fn of(cfg: &RunConfig) -> EvalSim<'static> {
         EvalSim {
-            traffic: traffic_name(cfg.sim.traffic),
+            traffic: cfg.sim.traffic.as_str(),
             offroad_ends_episode: cfg.sim.offroad_ends_episode,
             all_egos: false,
         }
     }
 }
 
-/// The real scenes evaluated at the end of a run: `$TPSP_DATA_DIR` or
-/// `../shared/data/gpudrive_examples`, where it holds scene files.
+/// The real scenes evaluated at the end of a run ([`tpsp_sim::source::real_scene_dir`]),
+/// where it holds scene files.
 fn real_scene_dir() -> Option<PathBuf> {
-    let dir = std::env::var_os("TPSP_DATA_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("../shared/data/gpudrive_examples"));
-    let has_scene = std::fs::read_dir(&dir)
-        .ok()?
-        .filter_map(|e| e.ok())
-        .any(|e| e.path().is_file() && e.path().extension().is_some_and(|x| x == "json"));
-    if has_scene { std::fs::canonicalize(dir).ok() } else { None }
+    if tpsp_sim::source::real_scene_files().is_empty() {
+        return None;
+    }
+    std::fs::canonicalize(tpsp_sim::source::real_scene_dir()).ok()
 }
 
 /// Run `actor eval` as a child process, its table on our stdout.

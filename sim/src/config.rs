@@ -32,6 +32,22 @@ pub enum Traffic {
     Reactive,
 }
 
+impl Traffic {
+    pub const ALL: [Traffic; 2] = [Traffic::Log, Traffic::Reactive];
+
+    /// Parse a mode name (`log`, `reactive`), as in the config.
+    pub fn parse(s: &str) -> Option<Traffic> {
+        Traffic::ALL.into_iter().find(|t| t.as_str() == s)
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Traffic::Log => "log",
+            Traffic::Reactive => "reactive",
+        }
+    }
+}
+
 /// Layout of one agent's observation: ego (6: speed/30, length/10, width/5, goal x/50 and
 /// y/50 in the agent frame, share of the episode left), P partner slots × 10, R road slots × 13.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]

@@ -84,6 +84,24 @@ pub struct SceneSource {
     cache_capacity: usize,
 }
 
+/// The folder of the real GPUDrive scenes: `$TPSP_DATA_DIR`, else
+/// `../shared/data/gpudrive_examples` (relative to the working directory).
+pub fn real_scene_dir() -> PathBuf {
+    std::env::var_os("TPSP_DATA_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("../shared/data/gpudrive_examples"))
+}
+
+/// The `.json` scene files directly in [`real_scene_dir`], sorted; empty where it is absent.
+pub fn real_scene_files() -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(real_scene_dir())
+        .map(|rd| rd.filter_map(|e| e.ok().map(|e| e.path())).collect())
+        .unwrap_or_default();
+    files.retain(|p| p.is_file() && p.extension().is_some_and(|e| e == "json"));
+    files.sort();
+    files
+}
+
 impl SceneSource {
     /// Default number of compiled scenes kept in memory.
     pub const DEFAULT_CACHE: usize = 2048;

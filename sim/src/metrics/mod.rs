@@ -98,11 +98,18 @@ pub struct EpisodeMetrics {
     pub collided_vru: bool,
 }
 
+impl CollisionKind {
+    /// Hit from behind by a moving object while itself moving (NAVSIM's active-rear), or hit
+    /// while stopped: collisions the policy did not cause.
+    pub fn is_rear_end(self) -> bool {
+        matches!(self, CollisionKind::ActiveRear | CollisionKind::StoppedEgo)
+    }
+}
+
 impl EpisodeMetrics {
-    /// The ego was hit from behind by a moving object while itself moving (NAVSIM's
-    /// active-rear), or hit while stopped: collisions the policy did not cause.
+    /// The ego's (first) collision was a rear end ([`CollisionKind::is_rear_end`]).
     pub fn rear_ended(&self) -> bool {
-        matches!(self.collision_kind, Some(CollisionKind::ActiveRear | CollisionKind::StoppedEgo))
+        self.collision_kind.is_some_and(CollisionKind::is_rear_end)
     }
 }
 
