@@ -274,12 +274,21 @@ mod tests {
     }
 
     /// Δξ = −‖z − z*‖ over the used dimensions pulls λ·z_max ⊙ tanh(μ) toward z*.
+    /// Two network seeds; the distance must fall below a quarter of its start and stay there
+    /// (the σ floor, `net::LOG_STD_MIN`, is what keeps it there: without it σ collapses and G_φ
+    /// drifts off the optimum again within a few hundred updates).
     #[test]
     fn reinforce_moves_mu_toward_a_synthetic_optimum() {
+        for net_seed in [11, 13] {
+            reinforce_toward_optimum(net_seed);
+        }
+    }
+
+    fn reinforce_toward_optimum(net_seed: u64) {
         let dev = Device::Cpu;
         let net_cfg = tiny_cfg();
-        let cfg = ReinforceConfig { lr: 5e-3, ..ReinforceConfig::default() };
-        let mut tr = Reinforce::new(net_cfg, cfg, 11, &dev).unwrap();
+        let cfg = ReinforceConfig { lr: 1e-3, ..ReinforceConfig::default() };
+        let mut tr = Reinforce::new(net_cfg, cfg, net_seed, &dev).unwrap();
         let feats: Vec<SceneFeatures> = (0..32).map(|i| random_features(i % 6, 1 + i % 5, i as u64)).collect();
         let z_pi = random_z_pi(feats.len(), net_cfg.latent_in, 5);
         let zmax = zmax_vector(&ZMax::default());
@@ -302,7 +311,11 @@ mod tests {
         let before = mean_dist(&tr);
         let mut rng = Rng::new(3);
         let batch = FeatureBatch::from_features(&feats).unwrap();
-        for _ in 0..200 {
+        let mut late = Vec::new();
+        for it in 0..400 {
+            if it >= 200 && it % 50 == 0 {
+                late.push(mean_dist(&tr));
+            }
             let out = tr.net().forward(&batch, &z_pi, None).unwrap();
             let (mu, ls) = (out.mu.to_vec2::<f32>().unwrap(), out.log_std.to_vec2::<f32>().unwrap());
             let mut samples = Vec::new();
@@ -316,9 +329,9 @@ mod tests {
             let st = tr.update(&feats, &z_pi, &samples, &dxi).unwrap();
             assert!(st.loss.is_finite() && st.grad_norm.is_finite());
         }
-        let after = mean_dist(&tr);
-        assert!(after < 0.5 * before, "distance to z* went {before} → {after}");
-        assert_eq!(tr.num_updates(), 200);
+        late.push(mean_dist(&tr));
+        assert!(late.iter().all(|&d| d < 0.25 * before), "seed {net_seed}: distance to z* went {before} → {late:?}");
+        assert_eq!(tr.num_updates(), 400);
     }
 
     #[test]

@@ -44,8 +44,13 @@ use crate::features::{EGO_DIM, N_MAX, OBJ_DIM, RISK_DIM, ROAD_DIM};
 use crate::select::{Selection, top_k};
 use crate::{PerturberError, Result};
 
-/// Bounds of log σ (σ ∈ [e⁻⁵, e²]).
-pub const LOG_STD_MIN: f32 = -5.0;
+/// Bounds of log σ (σ ∈ [e⁻³, e²]). The floor keeps G_φ exploring: with the batch-normalised
+/// advantage (Â has unit spread however alike the samples are) a σ that collapses after G_φ
+/// has found its optimum turns every update into noise scaled by 1/σ, and G_φ walks away again.
+/// Measured on the synthetic optimum of `update::tests` (lr 1e-3, three seeds): with a floor at
+/// e⁻⁵ the distance fell from 1.5 to 0.18–0.27 by update 100, σ went to the floor and it rose
+/// back to 0.28–1.19 by update 500; with e⁻³ it stayed at 0.06–0.11.
+pub const LOG_STD_MIN: f32 = -3.0;
 /// Upper bound of log σ.
 pub const LOG_STD_MAX: f32 = 2.0;
 

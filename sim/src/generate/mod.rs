@@ -176,6 +176,13 @@ pub fn generate(family: Family, seed: u64, cfg: &GenConfig) -> SceneFile {
     generate_detailed(family, seed, cfg).0
 }
 
+/// The goal is where the log is this many steps (1 s) before its end *(ours)*. With the goal at
+/// the log's last position (as in the real scenes) the expert itself enters the 2 m goal radius
+/// only at step 74–80 of the episode's 80, so a policy a few per cent slower than its log over
+/// the whole episode never reaches it (issue #15 note). The logged route (EP) still runs to
+/// the end.
+pub const GOAL_LEAD_STEPS: usize = 10;
+
 /// Round to `1/scale` so the JSON stays short (values are still exact after a round trip).
 fn q(x: f64, scale: f64) -> f64 {
     (x * scale).round() / scale
@@ -222,7 +229,7 @@ fn to_file(family: Family, seed: u64, b: &Built, hazards: usize, rng: &mut Rng) 
         let velocity: Vec<[f64; 2]> = (0..LOG_STEPS)
             .map(|t| [q(tr.v[t] * (tr.h[t] + rot).cos(), 1e4), q(tr.v[t] * (tr.h[t] + rot).sin(), 1e4)])
             .collect();
-        let goal = position[LOG_STEPS - 1];
+        let goal = position[LOG_STEPS - 1 - GOAL_LEAD_STEPS];
         objects.push(ObjectRecord {
             position,
             width: q(tr.dims.width, 1e3),

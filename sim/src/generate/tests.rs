@@ -86,7 +86,7 @@ fn check_scene(family: Family, seed: u64, cfg: &GenConfig) -> Stats {
     for o in &file.objects {
         assert!(o.position.len() == 91 && o.heading.len() == 91 && o.velocity.len() == 91 && o.valid.len() == 91);
         assert!(o.valid.iter().all(|&v| v) && o.position.iter().all(|p| p.z == Some(0.0)) && o.height.is_some());
-        assert_eq!(o.goal, o.position[90]);
+        assert_eq!(o.goal, o.position[90 - super::GOAL_LEAD_STEPS]);
         if o.kind == "pedestrian" {
             assert!((0.6..=0.9).contains(&o.length) && (0.6..=0.9).contains(&o.width));
         }

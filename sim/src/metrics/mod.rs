@@ -27,8 +27,9 @@
 //!   the collided object counts too.
 //! - **EP**: the ego's final position projected onto the logged ego route (its valid log
 //!   positions, steps 10–90), as arc length over the route length, clipped to [0, 1]; 1 when the
-//!   route is shorter than 1 m, and *(ours)* 1 when the goal (the route's end) was reached,
-//!   since the episode stops 2 m before the end.
+//!   route is shorter than 1 m, and *(ours)* 1 when the goal was reached, since the episode
+//!   stops 2 m short of the goal (the route's end in the real scenes; 1 s of the log before it
+//!   in the generated ones, [`crate::generate::GOAL_LEAD_STEPS`]).
 //! - goal, collided (any fault), off-road (ever), km driven (sum of per-step ego displacement).
 //!
 //! Boxes in collision tests are the collision boxes (`collision_box_scale`), as in the world.
@@ -121,11 +122,7 @@ pub fn classify_collision(ego: &Obb, ego_speed: f32, other: &Obb, other_speed: f
     if other_speed < STOPPED_SPEED_MPS {
         return CollisionKind::StoppedTrack;
     }
-    let (s, c) = ego.heading.sin_cos();
-    let back = REAR_AXLE_BEHIND_CENTRE_FRAC * 2.0 * ego.half_len;
-    let (rx, ry) = (other.cx - (ego.cx - c * back), other.cy - (ego.cy - s * back));
-    let norm = (rx * rx + ry * ry).sqrt();
-    if norm > 0.0 && (rx * c + ry * s) / norm < BEHIND_ANGLE_DEG.to_radians().cos() {
+    if is_behind(ego, other) {
         return CollisionKind::ActiveRear;
     }
     let k = ego.corners();
@@ -133,6 +130,16 @@ pub fn classify_collision(ego: &Obb, ego_speed: f32, other: &Obb, other_speed: f
         return CollisionKind::ActiveFront;
     }
     CollisionKind::ActiveLateral
+}
+
+/// Is `other`'s centre behind the ego: more than [`BEHIND_ANGLE_DEG`] off the ego's heading,
+/// seen from its rear axle (nuPlan's `is_agent_behind`)?
+pub fn is_behind(ego: &Obb, other: &Obb) -> bool {
+    let (s, c) = ego.heading.sin_cos();
+    let back = REAR_AXLE_BEHIND_CENTRE_FRAC * 2.0 * ego.half_len;
+    let (rx, ry) = (other.cx - (ego.cx - c * back), other.cy - (ego.cy - s * back));
+    let norm = (rx * rx + ry * ry).sqrt();
+    norm > 0.0 && (rx * c + ry * s) / norm < BEHIND_ANGLE_DEG.to_radians().cos()
 }
 
 /// Is the ego at fault for a collision of `kind` (off-road at that step counts for lateral)?

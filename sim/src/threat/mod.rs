@@ -23,6 +23,7 @@
 //! them. When the ego has been removed (after a collision or the goal), its last state is used.
 
 use crate::math::Obb;
+use crate::metrics::{at_fault, classify_collision, is_behind};
 use crate::world::World;
 use crate::world::collision::edge_distance;
 use serde::{Deserialize, Serialize};
@@ -59,6 +60,13 @@ pub struct ThreatConfig {
     pub top_k: usize,
     /// β, the weight of the instability V in ξ (default 0.5, unitless).
     pub beta: f32,
+    /// Count only the threats the ego can answer for *(ours)*: the TTC and distance terms skip
+    /// objects behind the ego (nuPlan's `is_agent_behind`, [`crate::metrics::is_behind`]), and
+    /// c_col counts only a collision the ego is at fault for (NC's rule,
+    /// [`crate::metrics::at_fault`]). Default false (the paper's symmetric terms). Under log
+    /// replay a follower sped up by δv rams any ego that keeps its log's pace, and with the
+    /// symmetric terms G_φ learns exactly those unavoidable threats (issue #15 note).
+    pub accountable_only: bool,
 }
 
 impl Default for ThreatConfig {
@@ -74,6 +82,7 @@ impl Default for ThreatConfig {
             edge_scale_m: 2.0,
             top_k: 10,
             beta: 0.5,
+            accountable_only: false,
         }
     }
 }
@@ -221,6 +230,9 @@ pub fn step_threat(w: &World, cfg: &ThreatConfig) -> StepThreat {
             continue;
         }
         let other = w.obb(j, true);
+        if cfg.accountable_only && is_behind(&me, &other) {
+            continue;
+        }
         let (dx, dy) = (other.cx - me.cx, other.cy - me.cy);
         // Centre distance minus both radii bounds the box distance from below.
         if (dx * dx + dy * dy).sqrt() - me.radius() - other.radius() < d_min {
@@ -236,7 +248,13 @@ pub fn step_threat(w: &World, cfg: &ThreatConfig) -> StepThreat {
     let c_ttc = if ttc.is_finite() { clip01(1.0 - ttc / cfg.ttc_horizon_s) } else { 0.0 };
     let c_dist = clip01(1.0 - d_min / cfg.dist_scale_m);
     let c_edge = clip01(1.0 - d_edge / cfg.edge_scale_m);
-    let c_col = if ev.collided_with.is_some() { 1.0 } else { 0.0 };
+    let counted = |j: u32| {
+        let j = j as usize;
+        !cfg.accountable_only
+            || (j < o.num_objects
+                && at_fault(classify_collision(&me, w.speed[ego], &w.obb(j, true), w.speed[j]), ev.off_road))
+    };
+    let c_col = if ev.collided_with.is_some_and(counted) { 1.0 } else { 0.0 };
     let c_off = if ev.off_road { 1.0 } else { 0.0 };
     let c_t =
         clip01(cfg.w_ttc * c_ttc + cfg.w_dist * c_dist + cfg.w_edge * c_edge + cfg.w_col * c_col + cfg.w_off * c_off);

@@ -157,6 +157,35 @@ fn collision_off_road_and_edge_terms() {
 }
 
 #[test]
+fn accountable_only_skips_followers_and_not_at_fault_collisions() {
+    let acc = ThreatConfig { accountable_only: true, ..Default::default() };
+    // A follower 7.5 m behind (box gap) closing at 5 m/s: TTC 1.5 s under the paper's terms,
+    // nothing when only the ego's accountable threats count.
+    let sc = scene(vec![track(0.0, 0.0, 0.0, 5.0), track(-12.0, 0.0, 0.0, 10.0)], vec![far_edge()]);
+    let w = world(&sc, &Perturbation::ZERO);
+    let sym = step_threat(&w, &ThreatConfig::default());
+    assert!(close(sym.ttc_min_s, 1.5, 2e-3) && close(sym.d_min_m, 7.5, 1e-4), "{sym:?}");
+    let s = step_threat(&w, &acc);
+    assert_eq!((s.ttc_min_s, s.c_ttc, s.c_dist, s.c_t), (f32::INFINITY, 0.0, 0.0, 0.0), "{s:?}");
+    // The same car 12 m ahead, approached at 5 m/s, counts in both.
+    let sc = scene(vec![track(0.0, 0.0, 0.0, 10.0), track(12.0, 0.0, 0.0, 5.0)], vec![far_edge()]);
+    let w = world(&sc, &Perturbation::ZERO);
+    assert_eq!(step_threat(&w, &acc), step_threat(&w, &ThreatConfig::default()));
+    assert!(step_threat(&w, &acc).c_ttc > 0.0);
+    // Rear-ended while moving (active-rear): c_col = 1 under the paper's terms, 0 here; the
+    // ego's front into a slower car ahead (active-front, at fault): 1 in both.
+    let sc = scene(vec![track(0.0, 0.0, 0.0, 5.0), track(-20.0, 0.0, 0.0, 8.0)], vec![far_edge()]);
+    let mut w = world(&sc, &Perturbation::ZERO);
+    let [x, y] = [w.x[0], w.y[0]];
+    set_state(&mut w, 1, x - 4.4, y, 0.0, 8.0);
+    w.events[0].collided_with = Some(1);
+    assert_eq!(step_threat(&w, &ThreatConfig::default()).c_col, 1.0);
+    assert_eq!(step_threat(&w, &acc).c_col, 0.0);
+    set_state(&mut w, 1, x + 4.4, y, 0.0, 2.0);
+    assert_eq!((step_threat(&w, &ThreatConfig::default()).c_col, step_threat(&w, &acc).c_col), (1.0, 1.0));
+}
+
+#[test]
 fn step_threat_serde_round_trip_keeps_infinity() {
     let s = StepThreat { ttc_min_s: f32::INFINITY, d_min_m: 10.0, d_edge_m: 2.0, ..Default::default() };
     let json = serde_json::to_string(&s).unwrap();

@@ -508,8 +508,9 @@ mod tests {
                     heading = rng.f32() * std::f32::consts::TAU;
                     turn = if k % 90 == 60 { 0.05 } else { 0.8 };
                 }
-                if turn < 0.1 && k % 30 == 15 {
-                    // Out and back.
+                if turn < 0.1 && k % 30 == 25 {
+                    // Out (150 m, past the 80 m cut-off of every lane even on the small
+                    // generated maps) and back.
                     heading += std::f32::consts::PI;
                 }
                 heading += (rng.f32() - 0.5) * turn;
