@@ -1,11 +1,13 @@
 //! `tpsp-coordinator`: the coordinator role. [`state`] is the synchronous core (membership,
 //! policy store, scene sampler, per-version statistics), [`service`] the `tpsp.v1.Coordinator`
 //! gRPC layer over it, [`rundir`] the run directory, [`supervisor`] the process supervisor of
-//! `coordinator up`, and [`server`] wires the service onto a TCP listener.
+//! `coordinator up`, [`server`] wires the service onto a TCP listener, and [`http`] serves the
+//! Prometheus metrics.
 
 #![forbid(unsafe_code)]
 
 pub mod buffer;
+pub mod http;
 pub mod ladder;
 pub mod plot;
 pub mod rundir;

@@ -248,11 +248,33 @@ async fn up(
         core.attach_buffer(buffer, Some(log));
     }
     let svc = CoordinatorService::new(core);
+    let metrics = Arc::new(tpsp_coordinator::http::Metrics::new());
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(tpsp_coordinator::server::serve(listener, svc.clone(), async {
+    let server = tokio::spawn(tpsp_coordinator::server::serve(listener, svc.clone(), metrics.clone(), async {
         let _ = stop_rx.await;
     }));
     eprintln!("coordinator: run {run_id} serving on {bound}; run directory {}", root.display());
+    // Prometheus /metrics beside the gRPC port (empty coordinator.http_addr: off).
+    let (http_stop_tx, http_stop_rx) = tokio::sync::oneshot::channel::<()>();
+    if !cfg.coordinator.http_addr.is_empty() {
+        let want: SocketAddr = cfg.coordinator.http_addr.parse().context("coordinator.http_addr")?;
+        let l = tokio::net::TcpListener::bind(want)
+            .await
+            .with_context(|| format!("binding coordinator.http_addr {want}"))?;
+        let at = l.local_addr()?;
+        std::fs::write(root.join("http_addr"), format!("{at}\n")).ok();
+        eprintln!("coordinator: Prometheus metrics on http://{at}/metrics");
+        let (m, core) = (metrics.clone(), svc.core_handle());
+        tokio::spawn(async move {
+            if let Err(e) = tpsp_coordinator::http::serve(l, m, core, async {
+                let _ = http_stop_rx.await;
+            })
+            .await
+            {
+                tracing::error!("the HTTP side stopped: {e}");
+            }
+        });
+    }
 
     let mut sup = if serve_only {
         eprintln!("coordinator: --serve-only: waiting for workers started elsewhere");
@@ -370,7 +392,8 @@ async fn up(
                                 restart_in.as_secs_f64()
                             ),
                             SuperviseEvent::Restarted { name, pid } => {
-                                eprintln!("coordinator: restarted {name} (pid {pid})")
+                                eprintln!("coordinator: restarted {name} (pid {pid})");
+                                metrics.restarted(name.rsplit_once('-').map_or(name.as_str(), |(r, _)| r));
                             }
                         }
                     }
@@ -465,6 +488,7 @@ async fn up(
         }
     }
     let _ = stop_tx.send(());
+    let _ = http_stop_tx.send(());
     // Open server streams (WatchPolicy, WatchStats) would hold a graceful shutdown forever.
     let mut server = server;
     if tokio::time::timeout(Duration::from_secs(5), &mut server).await.is_err() {

@@ -1,8 +1,12 @@
 //! The run directory `runs/<name>/` (ARCHITECTURE §9): the resolved `config.toml`,
-//! `metrics.csv` (one row per policy version), `checkpoints/`, `logs/<role>-<id>.log`, `eval/`.
+//! `metrics.csv` (one row per policy version), `tb/` (the same rows as TensorBoard scalars),
+//! `checkpoints/`, `logs/<role>-<id>.log`, `eval/`.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use tpsp_proto::tensorboard::EventWriter;
 
 /// Columns of `metrics.csv`, in order.
 pub const METRICS_COLUMNS: &[&str] = &[
@@ -50,6 +54,35 @@ pub const METRICS_COLUMNS: &[&str] = &[
     "dropped_bad",
     "learner_samples_per_s",
 ];
+
+/// The TensorBoard tag of a `metrics.csv` column: `ppo/…` for the learner's diagnostics,
+/// `perturber/…` for ξ, Δξ, λ and B, `collision/…` for the collision split, `train/…` for the
+/// rest; `None` for the step (`env_steps`), the version and the Δξ histogram (written as a
+/// TensorBoard histogram, `perturber/delta_xi_hist`).
+pub fn metrics_tag(column: &str) -> Option<String> {
+    let group = match column {
+        "version" | "env_steps" | "delta_xi_hist" => return None,
+        "policy_loss"
+        | "value_loss"
+        | "entropy"
+        | "approx_kl"
+        | "clipfrac"
+        | "explained_variance"
+        | "grad_norm"
+        | "lr"
+        | "dropped_stale"
+        | "dropped_bad"
+        | "learner_samples_per_s" => "ppo",
+        c if c.starts_with("xi_") || c.starts_with("delta_xi") || c.starts_with("selected_") => "perturber",
+        "lambda" | "buffer_size" | "p_buffer" | "perturber_updates" | "infeasible_fraction" => "perturber",
+        c if c.starts_with("collision_") && c != "collision_rate" => "collision",
+        _ => "train",
+    };
+    Some(format!("{group}/{column}"))
+}
+
+/// Bins of the Δξ histogram column over [−1, 1].
+const DXI_HIST_RANGE: (f64, f64) = (-1.0, 1.0);
 
 /// One `metrics.csv` row.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -182,6 +215,9 @@ impl MetricsRow {
 #[derive(Debug, Clone)]
 pub struct RunDir {
     pub root: PathBuf,
+    /// `tb/`'s event file for the metrics rows (`None` when it could not be created; the run
+    /// goes on without it, with a warning).
+    tb: Option<Arc<Mutex<EventWriter>>>,
 }
 
 impl RunDir {
@@ -205,7 +241,14 @@ impl RunDir {
         if !metrics.exists() {
             std::fs::write(&metrics, format!("{}\n", METRICS_COLUMNS.join(",")))?;
         }
-        Ok(RunDir { root: root.to_path_buf() })
+        let tb = match EventWriter::create(&root.join("tb"), "coordinator") {
+            Ok(w) => Some(Arc::new(Mutex::new(w))),
+            Err(e) => {
+                tracing::warn!("no TensorBoard events for this run: cannot create {}/tb: {e}", root.display());
+                None
+            }
+        };
+        Ok(RunDir { root: root.to_path_buf(), tb })
     }
 
     pub fn checkpoints(&self) -> PathBuf {
@@ -216,10 +259,25 @@ impl RunDir {
         self.root.join("logs").join(format!("{role}-{id}.log"))
     }
 
-    /// Append one row to `metrics.csv`.
+    /// Append one row to `metrics.csv`, and the same row's scalars (parsed from the CSV text)
+    /// and Δξ histogram to `tb/` at step = env steps. A TensorBoard write error is logged, not
+    /// returned: the CSV is the record.
     pub fn append_metrics(&self, row: &MetricsRow) -> std::io::Result<()> {
+        let line = row.csv();
         let mut f = std::fs::OpenOptions::new().append(true).open(self.root.join("metrics.csv"))?;
-        f.write_all(row.csv().as_bytes())
+        f.write_all(line.as_bytes())?;
+        if let Some(tb) = &self.tb {
+            let mut w = tb.lock().unwrap_or_else(|p| p.into_inner());
+            let step = row.env_steps.min(i64::MAX as u64) as i64;
+            let hist = row.perturber.as_ref().map(|p| p.delta_xi_hist.as_slice()).unwrap_or(&[]);
+            let res = w
+                .csv_row(METRICS_COLUMNS, &line, "env_steps", metrics_tag)
+                .and_then(|_| w.histogram(step, "perturber/delta_xi_hist", DXI_HIST_RANGE.0, DXI_HIST_RANGE.1, hist));
+            if let Err(e) = res {
+                tracing::warn!("TensorBoard event write to {} failed: {e}", w.path().display());
+            }
+        }
+        Ok(())
     }
 
     /// Read `metrics.csv` back (for plots and resume): one `Vec<Option<f64>>` per row, in

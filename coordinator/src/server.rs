@@ -2,8 +2,10 @@
 //! TCP no-delay (STACK-NOTES: `Server::tcp_nodelay` is ignored by `serve_with_incoming`, and
 //! without no-delay every unary call takes ~40 ms on loopback).
 
+use crate::http::{Metrics, RpcMetricsLayer};
 use crate::service::CoordinatorService;
 use std::net::SocketAddr;
+use std::sync::Arc;
 use tokio::net::TcpListener;
 use tonic::transport::Server;
 use tonic::transport::server::TcpIncoming;
@@ -16,10 +18,11 @@ pub async fn bind(addr: SocketAddr) -> std::io::Result<(TcpListener, SocketAddr)
     Ok((l, a))
 }
 
-/// Serve until `shutdown` resolves.
+/// Serve until `shutdown` resolves; every request is counted and timed into `metrics`.
 pub async fn serve(
     listener: TcpListener,
     svc: CoordinatorService,
+    metrics: Arc<Metrics>,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> anyhow::Result<()> {
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
@@ -29,6 +32,7 @@ pub async fn serve(
         .build_v1()?;
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     Server::builder()
+        .layer(RpcMetricsLayer(metrics))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(CoordinatorServer::new(svc).max_decoding_message_size(8 << 20))

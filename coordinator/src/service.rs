@@ -44,6 +44,11 @@ impl CoordinatorService {
     }
 
     /// The core, for the `up` loop (progress, budget, shutdown).
+    /// The shared state, for the HTTP side (`/metrics`).
+    pub fn core_handle(&self) -> Arc<Mutex<Core>> {
+        self.core.clone()
+    }
+
     pub fn core(&self) -> MutexGuard<'_, Core> {
         // A panic while holding the lock would poison it; the state is still consistent
         // (every mutation is a few plain assignments), so keep serving.

@@ -86,7 +86,8 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
 
     // Policy and optimizer: from the latest checkpoint, or fresh from the run seed.
     let pcfg = PolicyConfig { layout, factored_actions: l.factored_actions, ..PolicyConfig::default() };
-    let (policy, mut version, mut env_steps) = match latest_checkpoint(&ckpt_dir) {
+    let ckpt = latest_checkpoint(&ckpt_dir);
+    let (mut policy, mut version, mut env_steps) = match ckpt {
         Some(v) => {
             let bytes = std::fs::read(ckpt_dir.join(format!("policy-v{v}.safetensors")))?;
             let (p, meta) = Policy::from_snapshot(&bytes, &layout, &device)?;
@@ -111,6 +112,30 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             (p, 1, 0)
         }
     };
+    // A learner restarted mid-run (it died, and the supervisor started it again) resumes from
+    // its last checkpoint, written every `checkpoint_every` versions, while the coordinator
+    // already holds newer versions that it published since. It takes the coordinator's latest
+    // snapshot instead and goes on from there (with the checkpoint's optimizer moments): a
+    // restart then costs no versions and its first publish is newer than the latest.
+    if ckpt.is_some() {
+        match rt.block_on(tpsp_proto::client::fetch_policy(&mut client, 0)) {
+            Ok((v, bytes)) if v > version => match Policy::from_snapshot(&bytes, &layout, &device) {
+                Ok((p, meta)) => {
+                    tracing::warn!(
+                        checkpoint = version,
+                        latest = v,
+                        "the coordinator holds newer versions than the last checkpoint: continuing from its latest"
+                    );
+                    (policy, version, env_steps) = (p, v.max(meta.policy_version), meta.env_steps);
+                }
+                Err(e) => tracing::error!(
+                    "the coordinator's latest policy v{v} does not load ({e}): resuming from checkpoint v{version}"
+                ),
+            },
+            Ok(_) => {}
+            Err(e) => tracing::info!("no newer policy at the coordinator ({e}): resuming from checkpoint v{version}"),
+        }
+    }
     let named: Vec<(String, candle_core::Var)> = policy
         .varmap()
         .data()
@@ -120,8 +145,8 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
     let mut opt = AdamW::new(named, AdamWConfig { lr: l.lr, weight_decay: l.weight_decay, ..Default::default() })?;
-    if latest_checkpoint(&ckpt_dir) == Some(version) {
-        let st = candle_core::safetensors::load(ckpt_dir.join(format!("optim-v{version}.safetensors")), &device)?;
+    if let Some(c) = ckpt {
+        let st = candle_core::safetensors::load(ckpt_dir.join(format!("optim-v{c}.safetensors")), &device)?;
         opt.load_state(&st)?;
         version += 1;
     }

@@ -16,6 +16,7 @@ use tonic::transport::server::TcpIncoming;
 use tpsp_perturber::service::{BatchRecord, PerturberCore, PerturberService, ReportOutcome};
 use tpsp_proto::client::{CoordinatorClient, connect, follow_policies};
 use tpsp_proto::config::RunConfig;
+use tpsp_proto::tensorboard::EventWriter;
 use tpsp_proto::v1;
 use tpsp_proto::v1::perturber_server::PerturberServer;
 use tpsp_sim::source::SceneSource;
@@ -180,6 +181,14 @@ async fn run(args: Args) -> Result<()> {
         let ckpt_every = cfg.perturber.checkpoint_every.max(1);
         tokio::spawn(async move {
             let mut csv = run_dir.as_ref().and_then(|d| open_csv(&d.join("perturber.csv")));
+            let mut tb = run_dir.as_ref().and_then(|d| match EventWriter::create(&d.join("tb"), "perturber") {
+                Ok(w) => Some(w),
+                Err(e) => {
+                    tracing::warn!("no TensorBoard events for G_φ's batches: {e}");
+                    None
+                }
+            });
+            let header: Vec<&str> = BatchRecord::CSV_HEADER.split(',').collect();
             let mut tick = tokio::time::interval(Duration::from_secs(2));
             // Candidates a failed PushBuffer could not deliver, sent again with the next push.
             let mut unsent: Vec<v1::BufferCandidate> = Vec::new();
@@ -193,9 +202,16 @@ async fn run(args: Args) -> Result<()> {
                             }
                             for b in &o.batches {
                                 log_batch(b);
+                                let line = b.csv();
                                 if let Some(f) = csv.as_mut() {
-                                    let _ = f.write_all(b.csv().as_bytes());
+                                    let _ = f.write_all(line.as_bytes());
                                     let _ = f.flush();
+                                }
+                                // The same row in TensorBoard, at step = env steps.
+                                if let Some(w) = tb.as_mut()
+                                    && let Err(e) = w.csv_row(&header, &line, "env_steps", batch_tag)
+                                {
+                                    tracing::warn!("TensorBoard write to {} failed: {e}", w.path().display());
                                 }
                                 if let Some(u) = &b.update
                                     && u.num_updates % ckpt_every == 0
@@ -266,6 +282,12 @@ async fn run(args: Args) -> Result<()> {
     checkpoint(&core, args.run_dir.as_ref(), updates);
     tracing::info!(updates, "stopping");
     Ok(())
+}
+
+/// The TensorBoard tag of a `perturber.csv` column (`perturber_batch/…`; the batch number and
+/// the step column are not scalars).
+fn batch_tag(column: &str) -> Option<String> {
+    (column != "batch" && column != "env_steps").then(|| format!("perturber_batch/{column}"))
 }
 
 fn open_csv(path: &std::path::Path) -> Option<std::fs::File> {

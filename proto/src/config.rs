@@ -148,6 +148,9 @@ pub struct CoordinatorSection {
     pub max_restarts: u32,
     /// Window for counting restarts, s (default 120).
     pub restart_window_s: u32,
+    /// HTTP listen address of Prometheus `/metrics` (default 127.0.0.1:0, a free loopback
+    /// port, printed at start and written to `RUN_DIR/http_addr`); empty = off.
+    pub http_addr: String,
 }
 
 impl Default for CoordinatorSection {
@@ -158,6 +161,7 @@ impl Default for CoordinatorSection {
             lease_ms: 10_000,
             max_restarts: 5,
             restart_window_s: 120,
+            http_addr: "127.0.0.1:0".into(),
         }
     }
 }
@@ -405,6 +409,13 @@ impl RunConfig {
         }
         if self.coordinator.addr.parse::<std::net::SocketAddr>().is_err() {
             e.push(format!("coordinator.addr must be host:port, got {:?}", self.coordinator.addr));
+        }
+        if !self.coordinator.http_addr.is_empty() && self.coordinator.http_addr.parse::<std::net::SocketAddr>().is_err()
+        {
+            e.push(format!(
+                "coordinator.http_addr must be host:port or empty (off), got {:?}",
+                self.coordinator.http_addr
+            ));
         }
         if self.coordinator.lease_ms < 500 {
             e.push(format!("coordinator.lease_ms must be ≥ 500, got {}", self.coordinator.lease_ms));

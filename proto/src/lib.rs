@@ -14,6 +14,7 @@ pub mod config;
 pub mod convert;
 pub mod shm;
 pub mod telemetry;
+pub mod tensorboard;
 
 /// The `tpsp.v1` package: messages, `coordinator_client`, `coordinator_server`.
 #[allow(missing_docs, missing_debug_implementations, clippy::all, clippy::pedantic)]

@@ -49,3 +49,41 @@ pub fn temp_dir(tag: &str) -> PathBuf {
     std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("creating {}: {e}", d.display()));
     d
 }
+
+/// A Python venv under the target directory (`<target>/py-<name>`) with `packages` installed by
+/// pip, made on first use and reused after (a `.ready` marker records the packages). `None`,
+/// with the reason on stderr, where python3, venv or pip (PyPI) is not available: the tests
+/// that need it then skip. Used only to check the project, never at run time.
+pub fn python_venv(name: &str, packages: &[&str]) -> Option<PathBuf> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let target = std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| root.join("target"));
+    let dir = target.join(format!("py-{name}"));
+    let marker = dir.join(".ready");
+    let want = packages.join(" ");
+    if std::fs::read_to_string(&marker).is_ok_and(|s| s == want) {
+        return Some(dir);
+    }
+    let run = |cmd: &mut std::process::Command, what: &str| -> Option<()> {
+        match cmd.output() {
+            Ok(o) if o.status.success() => Some(()),
+            Ok(o) => {
+                eprintln!("SKIP: {what} failed: {}", String::from_utf8_lossy(&o.stderr).lines().last().unwrap_or(""));
+                None
+            }
+            Err(e) => {
+                eprintln!("SKIP: {what}: {e}");
+                None
+            }
+        }
+    };
+    let _ = std::fs::remove_dir_all(&dir);
+    run(std::process::Command::new("python3").args(["-m", "venv"]).arg(&dir), "python3 -m venv")?;
+    run(
+        std::process::Command::new(dir.join("bin/pip"))
+            .args(["install", "-q", "--disable-pip-version-check"])
+            .args(packages),
+        &format!("pip install {want}"),
+    )?;
+    std::fs::write(&marker, &want).ok()?;
+    Some(dir)
+}

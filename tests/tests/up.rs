@@ -1,6 +1,8 @@
 //! `coordinator up` (full TPSP) on the real binaries, with a small budget: versions advance, chunks carry
-//! advancing policy versions, `metrics.csv` and the eval JSON are written, and an actor killed
-//! with SIGKILL mid-run is restarted while the run completes.
+//! advancing policy versions, `metrics.csv`, the TensorBoard events (checked with TensorBoard's
+//! reader, in a venv the test makes) and the eval JSON are written, and an actor killed with
+//! SIGKILL mid-run is restarted while the run completes; so are the perturber and the learner (which
+//! goes on from the coordinator's latest version, not from its older checkpoint).
 
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
@@ -35,7 +37,9 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
             "--set",
             "learner.minibatch_size=512",
             "--set",
-            "learner.checkpoint_every=2",
+            // Only the initial and the final checkpoint: the learner killed below restarts from
+            // v1 while the coordinator holds newer versions.
+            "learner.checkpoint_every=1000",
             "--set",
             "coordinator.restart_window_s=600",
             "--set",
@@ -66,8 +70,11 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     let mut log = Vec::new();
     let mut actor_pid: Option<u32> = None;
     let mut perturber_pid: Option<u32> = None;
+    let mut learner_pid: Option<u32> = None;
     let mut killed = false;
     let mut perturber_killed = false;
+    let mut learner_killed = false;
+    let mut scrape: Option<String> = None;
     loop {
         while let Ok(l) = rx.try_recv() {
             if let Some(rest) = l.strip_prefix("coordinator: started actor-0 (pid ") {
@@ -75,6 +82,9 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
             }
             if let Some(rest) = l.strip_prefix("coordinator: started perturber-0 (pid ") {
                 perturber_pid = rest.trim_end_matches(')').parse().ok();
+            }
+            if let Some(rest) = l.strip_prefix("coordinator: started learner-0 (pid ") {
+                learner_pid = rest.trim_end_matches(')').parse().ok();
             }
             log.push(l);
         }
@@ -92,6 +102,17 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
             let st = Command::new("kill").args(["-9", &pid.to_string()]).status().expect("kill runs");
             assert!(st.success(), "kill -9 {pid}");
             perturber_killed = true;
+        }
+        if !learner_killed && rows >= 6 {
+            let pid = learner_pid.expect("the coordinator names learner-0's pid");
+            let st = Command::new("kill").args(["-9", &pid.to_string()]).status().expect("kill runs");
+            assert!(st.success(), "kill -9 {pid}");
+            learner_killed = true;
+        }
+        if scrape.is_none() && learner_killed && rows >= 9 {
+            // Prometheus /metrics, at the address the coordinator wrote (a free port).
+            let addr = std::fs::read_to_string(run_dir.join("http_addr")).expect("RUN_DIR/http_addr");
+            scrape = Some(http_get(addr.trim(), "/metrics"));
         }
         if let Ok(Some(status)) = child.try_wait() {
             while let Ok(l) = rx.recv_timeout(Duration::from_millis(200)) {
@@ -112,6 +133,8 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     assert!(text.contains("coordinator: finished"), "{text}");
     assert!(perturber_killed, "the run ended before the perturber could be killed:\n{text}");
     assert!(text.contains("coordinator: restarted perturber-0"), "the perturber was not restarted:\n{text}");
+    assert!(learner_killed, "the run ended before the learner could be killed:\n{text}");
+    assert!(text.contains("coordinator: restarted learner-0"), "the learner was not restarted:\n{text}");
 
     // TPSP is on by default: G_φ trained on paired reports, and B received candidates.
     let batches = std::fs::read_to_string(run_dir.join("perturber.csv")).expect("perturber.csv");
@@ -126,8 +149,13 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     assert!(versions.len() >= 3, "metrics.csv:\n{metrics}");
     assert!(versions.windows(2).all(|w| w[1] > w[0]), "versions must increase:\n{metrics}");
 
-    // The learner saw chunks collected under advancing policy versions.
+    // The learner saw chunks collected under advancing policy versions, and its restart went on
+    // from the coordinator's latest version.
     let learner_log = std::fs::read_to_string(run_dir.join("logs/learner-0.log")).expect("learner log");
+    assert!(
+        learner_log.contains("continuing from its latest"),
+        "the restarted learner did not take the latest version"
+    );
     let chunk_versions: Vec<u64> = learner_log
         .lines()
         .filter_map(|l| l.split("chunk_version_max=").nth(1)?.split_whitespace().next()?.parse().ok())
@@ -153,4 +181,49 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     }
     assert!(stdout.contains("evaluation of policy"), "{stdout}");
     assert!(run_dir.join("plots/return.png").exists() || run_dir.join("plots/sps.png").exists());
+
+    // Prometheus: the scrape parses with the Prometheus project's parser and holds the run.
+    let scrape = scrape.expect("the run ended before /metrics was scraped");
+    assert!(scrape.starts_with("HTTP/1.1 200"), "{scrape}");
+    let body = scrape.split_once("\r\n\r\n").map(|(_, b)| b).unwrap_or("");
+    let prom = run_dir.join("metrics.prom");
+    std::fs::write(&prom, body).expect("writing the scrape");
+    let venv = tpsp_tests::python_venv("check", &["tensorboard", "prometheus-client"]);
+    match &venv {
+        None => eprintln!("SKIP the Prometheus parser check (no venv with prometheus-client)"),
+        Some(venv) => {
+            let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("prom_check.py");
+            let out = Command::new(venv.join("bin/python")).arg(&script).arg(&prom).output().expect("python runs");
+            let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+            assert!(out.status.success() && text.contains("prom_check: OK"), "{text}\n{body}");
+            eprintln!("{}", text.trim());
+        }
+    }
+
+    // TensorBoard: the events in tb/ hold what the CSVs hold, read by TensorBoard's own reader.
+    assert!(
+        std::fs::read_dir(run_dir.join("tb")).is_ok_and(|d| d.count() >= 2),
+        "tb/ holds the coordinator's and the perturber's event files"
+    );
+    match venv {
+        None => eprintln!("SKIP the TensorBoard reader check (no venv with the tensorboard package)"),
+        Some(venv) => {
+            let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tb_check.py");
+            let out = Command::new(venv.join("bin/python")).arg(&script).arg(&run_dir).output().expect("python runs");
+            let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+            assert!(out.status.success() && text.contains("tb_check: OK"), "{text}");
+            eprintln!("{}", text.trim());
+        }
+    }
+}
+
+/// A plain HTTP/1.1 GET (the whole response, headers included).
+fn http_get(addr: &str, path: &str) -> String {
+    use std::io::{Read, Write};
+    let mut c = std::net::TcpStream::connect(addr).unwrap_or_else(|e| panic!("connecting to {addr}: {e}"));
+    c.set_read_timeout(Some(Duration::from_secs(10))).expect("timeout");
+    write!(c, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").expect("request");
+    let mut out = String::new();
+    c.read_to_string(&mut out).expect("response");
+    out
 }
