@@ -137,11 +137,23 @@ pub struct RewardConfig {
     /// metric's test (its box, moved along its heading at its speed by 0.3, 0.6 or 0.9 s, hits
     /// an object ahead moved at its own velocity; ARCHITECTURE §6) pays −`ttc_violation`.
     pub ttc_violation: f32,
+    /// Paid every step the agent drives, the goal or collision step included (default 0, off).
+    /// A negative value is a time cost: the same route driven in fewer steps pays more, which
+    /// the sparse goal reward (+0.5, discounted over up to 80 steps) and the progress shaping
+    /// (whose sum does not depend on the pace) barely do.
+    pub per_step: f32,
 }
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        RewardConfig { collision: -3.5, off_road: -0.75, goal: 0.5, goal_progress: 0.0, ttc_violation: 0.0 }
+        RewardConfig {
+            collision: -3.5,
+            off_road: -0.75,
+            goal: 0.5,
+            goal_progress: 0.0,
+            ttc_violation: 0.0,
+            per_step: 0.0,
+        }
     }
 }
 
@@ -208,6 +220,7 @@ impl SimConfig {
             ("reward.goal", self.reward.goal),
             ("reward.goal_progress", self.reward.goal_progress),
             ("reward.ttc_violation", self.reward.ttc_violation),
+            ("reward.per_step", self.reward.per_step),
         ] {
             if !v.is_finite() {
                 errs.push(format!("{k} must be finite, got {v}"));

@@ -654,7 +654,7 @@ impl World {
             self.was_off_road[a] = off_road;
             let (gx, gy) = (o.goal_x[j] - self.x[j], o.goal_y[j] - self.y[j]);
             let goal = hit.is_none() && gx * gx + gy * gy < self.cfg.goal_radius_m * self.cfg.goal_radius_m;
-            let mut r = 0.0;
+            let mut r = rw.per_step;
             if hit.is_some() {
                 r += rw.collision;
             }
@@ -725,6 +725,21 @@ mod tests {
         let (r2, g2, _) = run(shaped, -4.0);
         assert!(!g2);
         assert!((r2 - 2.0 * 12.5 / 80.0).abs() < 1e-3, "{r2}");
+    }
+
+    #[test]
+    fn per_step_cost_is_paid_every_step_driven() {
+        // Holding 10 m/s the goal ends the episode at step 79; accelerating at 1 m/s² it comes
+        // sooner, and the time cost makes that pay.
+        let cost = RewardConfig { per_step: -0.01, ..RewardConfig::default() };
+        let (r, g, k) = run(cost, 0.0);
+        assert!(g && k == 79);
+        assert!((r - (0.5 - 0.01 * 79.0)).abs() < 1e-5, "{r}");
+        let (r_fast, g_fast, k_fast) = run(cost, 1.0);
+        assert!(g_fast && k_fast < 79, "goal {g_fast} at step {k_fast}");
+        assert!((r_fast - (0.5 - 0.01 * k_fast as f32)).abs() < 1e-5 && r_fast > r, "{r_fast} vs {r}");
+        // Off, the return does not depend on the pace.
+        assert_eq!(run(RewardConfig::default(), 1.0).0, run(RewardConfig::default(), 0.0).0);
     }
 
     /// The ego brakes to a stop at 4 m/s² from 10 m/s; a follower 15 m behind logs 10 m/s.
