@@ -226,6 +226,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let cur_version = Arc::new(AtomicU64::new(version));
     let perturber_addr = Arc::new(std::sync::Mutex::new(String::new()));
     let use_perturber = cfg.perturber.enabled;
+    let buffer_cfg = cfg.buffer.clone();
     let source = Arc::new(SceneSource::parse(&cfg.run.scenes).context("run.scenes")?);
     {
         let (stop, client, worker_id, lease) = (stop.clone(), client.clone(), join.worker_id, join.lease_ms);
@@ -292,11 +293,26 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                             continue;
                         }
                     };
-                    // One Perturb call per batch; without a perturber (or while it is down)
-                    // the scenes run as drawn.
-                    let items = if use_perturber { perturber.perturb(policy_version, &scenes).await } else { None };
+                    // One Perturb call per batch for the scenes to perturb; without a perturber
+                    // (or while it is down) the scenes run as drawn, and so does the
+                    // `buffer.original_share` of the scenes from D.
+                    let as_drawn: Vec<bool> =
+                        scenes.iter().map(|s| s.base.is_none() && buffer_cfg.runs_as_drawn(s.seed)).collect();
+                    let to_perturb: Vec<v1::SceneAssignment> =
+                        scenes.iter().zip(&as_drawn).filter(|(_, d)| !**d).map(|(s, _)| s.clone()).collect();
+                    let items = if use_perturber && !to_perturb.is_empty() {
+                        perturber.perturb(policy_version, &to_perturb).await
+                    } else {
+                        None
+                    };
+                    let mut next_item = 0;
                     for (i, s) in scenes.into_iter().enumerate() {
-                        let item = items.as_ref().and_then(|v| v.get(i));
+                        let item = if as_drawn[i] {
+                            None
+                        } else {
+                            next_item += 1;
+                            items.as_ref().and_then(|v| v.get(next_item - 1))
+                        };
                         match plan_episode(&source, &s, item) {
                             Ok(planned) => {
                                 // Waits while the queue is full.

@@ -244,11 +244,32 @@ pub struct BufferSection {
     pub p_end: f32,
     /// A candidate needs Δξ > 0 and ξ_per in this top fraction of its update batch (default 0.25).
     pub top_fraction: f32,
+    /// Share of the scenes drawn from D that run as drawn, unperturbed and unpaired (default 0:
+    /// every scene is perturbed by G_φ, as in the paper's Algorithm 1). The paper's text mixes
+    /// "the original and perturbed scenes" in the training set; this is that mix. Which scenes
+    /// run as drawn follows from each assignment's seed, so a run seed fixes it.
+    pub original_share: f32,
+}
+
+impl BufferSection {
+    /// Does the scene drawn from D with episode seed `seed` run as drawn
+    /// ([`BufferSection::original_share`])? A pure function of the seed.
+    pub fn runs_as_drawn(&self, seed: u64) -> bool {
+        if self.original_share <= 0.0 {
+            return false;
+        }
+        // SplitMix64 finaliser of the seed → a uniform in [0, 1).
+        let mut z = seed ^ 0x0816_1A1E_5CE7_E5ED;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+        ((z >> 11) as f64 / (1u64 << 53) as f64) < self.original_share as f64
+    }
 }
 
 impl Default for BufferSection {
     fn default() -> Self {
-        BufferSection { capacity: 10_000, p_start: 0.0, p_end: 0.5, top_fraction: 0.25 }
+        BufferSection { capacity: 10_000, p_start: 0.0, p_end: 0.5, top_fraction: 0.25, original_share: 0.0 }
     }
 }
 
@@ -462,9 +483,12 @@ impl RunConfig {
         if b.capacity == 0 {
             e.push("buffer.capacity must be ≥ 1".into());
         }
-        for (k, v) in
-            [("buffer.p_start", b.p_start), ("buffer.p_end", b.p_end), ("buffer.top_fraction", b.top_fraction)]
-        {
+        for (k, v) in [
+            ("buffer.p_start", b.p_start),
+            ("buffer.p_end", b.p_end),
+            ("buffer.top_fraction", b.top_fraction),
+            ("buffer.original_share", b.original_share),
+        ] {
             if !(0.0..=1.0).contains(&v) {
                 e.push(format!("{k} must be in [0, 1], got {v}"));
             }
@@ -502,6 +526,20 @@ impl RunConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn original_share_picks_a_seeded_subset_of_that_size() {
+        let b = |share| BufferSection { original_share: share, ..BufferSection::default() };
+        let frac = |share| (0..20_000u64).filter(|&s| b(share).runs_as_drawn(s)).count() as f64 / 20_000.0;
+        assert_eq!(frac(0.0), 0.0);
+        assert_eq!(frac(1.0), 1.0);
+        assert!((frac(0.3) - 0.3).abs() < 0.015, "{}", frac(0.3));
+        // A function of the seed: the same seeds every time, nested as the share grows.
+        assert!((0..1000u64).all(|s| b(0.3).runs_as_drawn(s) == b(0.3).runs_as_drawn(s)));
+        assert!((0..1000u64).all(|s| !b(0.3).runs_as_drawn(s) || b(0.6).runs_as_drawn(s)));
+        let bad = RunConfig { buffer: b(1.5), ..RunConfig::default() };
+        assert!(bad.validate().is_err());
+    }
 
     #[test]
     fn defaults_validate_and_round_trip() {
