@@ -45,7 +45,8 @@ def main():
             want = float(cell)
             if not math.isfinite(want):
                 continue
-            matches = [t for t in scalars if t.split("/", 1)[1] == col]
+            # perturber.csv's columns live under perturber_batch/ (some share a name, e.g. lambda).
+            matches = [t for t in scalars if not t.startswith("perturber_batch/") and t.split("/", 1)[1] == col]
             if len(matches) != 1:
                 fail(f"column {col}: tags {matches}")
             got = scalars[matches[0]].get(step)
