@@ -31,7 +31,15 @@ def main():
     ea = EventAccumulator(f"{run}/tb", size_guidance={"scalars": 0, "histograms": 0})
     ea.Reload()
     tags = ea.Tags()
-    scalars = {t: {e.step: e.value for e in ea.Scalars(t)} for t in tags["scalars"]}
+    # step -> values in event order (two rows can share a step: the last version's row and
+    # the closing row at the budget).
+    scalars = {}
+    for t in tags["scalars"]:
+        by_step = {}
+        for e in ea.Scalars(t):
+            by_step.setdefault(e.step, []).append(e.value)
+        scalars[t] = by_step
+    used = {}
     with open(f"{run}/metrics.csv") as f:
         rows = list(csv.DictReader(f))
     if not rows:
@@ -49,9 +57,12 @@ def main():
             matches = [t for t in scalars if not t.startswith("perturber_batch/") and t.split("/", 1)[1] == col]
             if len(matches) != 1:
                 fail(f"column {col}: tags {matches}")
-            got = scalars[matches[0]].get(step)
-            if got is None:
-                fail(f"{matches[0]} has no value at step {step}")
+            values = scalars[matches[0]].get(step, [])
+            k = used.get((matches[0], step), 0)
+            used[(matches[0], step)] = k + 1
+            if k >= len(values):
+                fail(f"{matches[0]} has no value #{k + 1} at step {step}")
+            got = values[k]
             if not close(got, want):
                 fail(f"{matches[0]} at step {step}: {got} in TensorBoard, {want} in metrics.csv")
             checked += 1
