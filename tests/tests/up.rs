@@ -189,32 +189,28 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     let prom = run_dir.join("metrics.prom");
     std::fs::write(&prom, body).expect("writing the scrape");
     let venv = tpsp_tests::python_venv("check", &["tensorboard", "prometheus-client"]);
-    match &venv {
-        None => eprintln!("SKIP the Prometheus parser check (no venv with prometheus-client)"),
-        Some(venv) => {
-            let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("prom_check.py");
-            let out = Command::new(venv.join("bin/python")).arg(&script).arg(&prom).output().expect("python runs");
-            let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-            assert!(out.status.success() && text.contains("prom_check: OK"), "{text}\n{body}");
-            eprintln!("{}", text.trim());
-        }
-    }
+    python_check(venv.as_deref(), "prom_check", &prom);
 
     // TensorBoard: the events in tb/ hold what the CSVs hold, read by TensorBoard's own reader.
     assert!(
         std::fs::read_dir(run_dir.join("tb")).is_ok_and(|d| d.count() >= 2),
         "tb/ holds the coordinator's and the perturber's event files"
     );
-    match venv {
-        None => eprintln!("SKIP the TensorBoard reader check (no venv with the tensorboard package)"),
-        Some(venv) => {
-            let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tb_check.py");
-            let out = Command::new(venv.join("bin/python")).arg(&script).arg(&run_dir).output().expect("python runs");
-            let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-            assert!(out.status.success() && text.contains("tb_check: OK"), "{text}");
-            eprintln!("{}", text.trim());
-        }
-    }
+    python_check(venv.as_deref(), "tb_check", &run_dir);
+}
+
+/// Run `tests/<name>.py ARG` in the check venv and require its "<name>: OK" line; skip with a
+/// message without the venv.
+fn python_check(venv: Option<&std::path::Path>, name: &str, arg: &std::path::Path) {
+    let Some(venv) = venv else {
+        eprintln!("SKIP {name} (no Python venv with tensorboard and prometheus-client)");
+        return;
+    };
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("{name}.py"));
+    let out = Command::new(venv.join("bin/python")).arg(&script).arg(arg).output().expect("python runs");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && text.contains(&format!("{name}: OK")), "{text}");
+    eprintln!("{}", text.trim());
 }
 
 /// A plain HTTP/1.1 GET (the whole response, headers included).
