@@ -38,6 +38,22 @@ pub struct BenchReport {
     pub heap_pages: String,
 }
 
+/// The machine a figure was measured on: the first `model name` of `/proc/cpuinfo` and the
+/// cores this process may use, e.g. "AMD EPYC, 2 cores" ("unknown CPU" off Linux).
+pub fn machine() -> String {
+    let model = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|t| cpu_model(&t));
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{}, {cores} cores", model.unwrap_or_else(|| "unknown CPU".into()))
+}
+
+/// The first `model name` value of a `/proc/cpuinfo` text.
+pub fn cpu_model(cpuinfo: &str) -> Option<String> {
+    cpuinfo
+        .lines()
+        .find_map(|l| l.split_once(':').filter(|(k, _)| k.trim() == "model name").map(|(_, v)| v.trim().to_string()))
+        .filter(|m| !m.is_empty())
+}
+
 pub fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
@@ -148,4 +164,15 @@ fn phase_split(cfg: &BenchConfig, inits: &[EpisodeInit]) -> [f64; 3] {
     }
     let n = agent_steps.max(1) as f64;
     [t_adv / n, t_evt / n, t_obs / n]
+}
+
+#[cfg(test)]
+mod machine_tests {
+    #[test]
+    fn cpu_model_is_the_first_model_name() {
+        let t = "processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 7B13\nprocessor\t: 1\nmodel name\t: other\n";
+        assert_eq!(super::cpu_model(t).as_deref(), Some("AMD EPYC 7B13"));
+        assert_eq!(super::cpu_model("processor\t: 0\n"), None);
+        assert!(super::machine().ends_with(" cores"));
+    }
 }

@@ -281,8 +281,9 @@ fn bench(
         steps_per_repeat: steps,
         repeats,
     };
+    let machine = tpsp_sim::bench::machine();
     eprintln!(
-        "bench: {} scenes from {scenes}, {envs} envs x {agents_per_env} agent slots, {threads} threads, control {control:?}, obs dim {}, {repeats} repeats x {steps} steps",
+        "bench on {machine}: {} scenes from {scenes}, {envs} envs x {agents_per_env} agent slots, {threads} threads, control {control:?}, obs dim {}, {repeats} repeats x {steps} steps",
         inits.len(),
         obs.dim()
     );
@@ -292,7 +293,7 @@ fn bench(
     let pages = &rep.heap_pages;
     if json {
         let j = serde_json::json!({
-            "scenes": scenes, "envs": envs, "threads": threads, "control": format!("{control:?}"), "obs_dim": obs.dim(),
+            "machine": machine, "scenes": scenes, "envs": envs, "threads": threads, "control": format!("{control:?}"), "obs_dim": obs.dim(),
             "agent_steps_per_s": rep.agent_steps_per_s, "median_agent_steps_per_s": med,
             "median_env_steps_per_s": median(&rep.env_steps_per_s), "mean_agents_per_env": rep.mean_agents_per_env,
             "episodes": rep.episodes, "mean_episode_len": rep.mean_episode_len,
@@ -302,7 +303,7 @@ fn bench(
         println!("{j}");
     } else {
         println!(
-            "median {:.0} agent-steps/s ({:.0} env-steps/s, {:.2} agents/env) over {} repeats; min {:.0} max {:.0}; {} episodes ended, mean length {:.1} steps",
+            "median {:.0} agent-steps/s ({:.0} env-steps/s, {:.2} agents/env) over {} repeats on {machine}; min {:.0} max {:.0}; {} episodes ended, mean length {:.1} steps",
             med,
             median(&rep.env_steps_per_s),
             rep.mean_agents_per_env,
