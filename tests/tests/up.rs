@@ -1,6 +1,7 @@
 //! `coordinator up` (full TPSP) on the real binaries, with a small budget: versions advance, chunks carry
 //! advancing policy versions, `metrics.csv`, the TensorBoard events (checked with TensorBoard's
-//! reader, in a venv the test makes) and the eval JSON are written, and an actor killed with
+//! reader, in a venv the test makes), a Prometheus scrape (checked with the Prometheus project's
+//! parser) and the eval JSON are written, and an actor killed with
 //! SIGKILL mid-run is restarted while the run completes; so are the perturber and the learner (which
 //! goes on from the coordinator's latest version, not from its older checkpoint).
 
