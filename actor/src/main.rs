@@ -305,15 +305,11 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                     } else {
                         None
                     };
-                    let mut next_item = 0;
-                    for (i, s) in scenes.into_iter().enumerate() {
-                        let item = if as_drawn[i] {
-                            None
-                        } else {
-                            next_item += 1;
-                            items.as_ref().and_then(|v| v.get(next_item - 1))
-                        };
-                        match plan_episode(&source, &s, item) {
+                    // The answers, in order, for the scenes that were sent.
+                    let mut answers = items.into_iter().flatten();
+                    for (s, drawn) in scenes.into_iter().zip(as_drawn) {
+                        let item = if drawn { None } else { answers.next() };
+                        match plan_episode(&source, &s, item.as_ref()) {
                             Ok(planned) => {
                                 // Waits while the queue is full.
                                 if scene_tx.send((planned, s.scene_id)).await.is_err() {

@@ -132,6 +132,11 @@ pub fn classify_collision(ego: &Obb, ego_speed: f32, other: &Obb, other_speed: f
     CollisionKind::ActiveLateral
 }
 
+/// Classify the collision of agent box `ego` with object `j` in `w`'s current state.
+pub fn classify_in_world(w: &World, ego: usize, j: usize) -> CollisionKind {
+    classify_collision(&w.obb(ego, true), w.speed[ego], &w.obb(j, true), w.speed[j])
+}
+
 /// Is `other`'s centre behind the ego: more than [`BEHIND_ANGLE_DEG`] off the ego's heading,
 /// seen from its rear axle (nuPlan's `is_agent_behind`)?
 pub fn is_behind(ego: &Obb, other: &Obb) -> bool {
@@ -287,7 +292,7 @@ impl MetricsTracker {
         self.off_road |= ev.off_road;
         self.goal |= ev.goal;
         if let Some(j) = ev.collided_with.map(|j| j as usize).filter(|&j| j < w.scene.objects.num_objects) {
-            let kind = classify_collision(&w.obb(ego, true), w.speed[ego], &w.obb(j, true), w.speed[j]);
+            let kind = classify_in_world(w, ego, j);
             if !self.collided {
                 self.kind = Some(kind);
                 self.vru = w.scene.objects.kind[j] != ObjectType::Vehicle;

@@ -23,7 +23,7 @@
 //! them. When the ego has been removed (after a collision or the goal), its last state is used.
 
 use crate::math::Obb;
-use crate::metrics::{at_fault, classify_collision, is_behind};
+use crate::metrics::{at_fault, classify_in_world, is_behind};
 use crate::world::World;
 use crate::world::collision::edge_distance;
 use serde::{Deserialize, Serialize};
@@ -250,9 +250,7 @@ pub fn step_threat(w: &World, cfg: &ThreatConfig) -> StepThreat {
     let c_edge = clip01(1.0 - d_edge / cfg.edge_scale_m);
     let counted = |j: u32| {
         let j = j as usize;
-        !cfg.accountable_only
-            || (j < o.num_objects
-                && at_fault(classify_collision(&me, w.speed[ego], &w.obb(j, true), w.speed[j]), ev.off_road))
+        !cfg.accountable_only || (j < o.num_objects && at_fault(classify_in_world(w, ego, j), ev.off_road))
     };
     let c_col = if ev.collided_with.is_some_and(counted) { 1.0 } else { 0.0 };
     let c_off = if ev.off_road { 1.0 } else { 0.0 };
