@@ -177,6 +177,22 @@ pub struct SimConfig {
     pub offroad_ends_episode: bool,
     /// Reward weights.
     pub reward: RewardConfig,
+    /// Spawn gate *(ours)*: an object whose clock a perturbation changed (δv or δt ≠ 0) may
+    /// enter the scene mid-episode only where its box, grown by
+    /// `spawn_clearance_m + spawn_headway_s · closing speed` on every side, is clear of every
+    /// controlled agent; until then it waits at its entry point, absent (its spawn shift grows
+    /// by a step). Without it a δt-delayed object appears at its t₀ position wherever the ego has
+    /// driven to, at full speed and possibly just ahead of it: a hazard no policy can see
+    /// coming. In logged data objects enter at the edge of perception, so the default
+    /// clearance is the observation radius, 50 m: a perturbed object never appears inside what
+    /// the policy sees. Measured (TPSP, 16M steps, seed 1, issue #15 note round 3): of 40
+    /// collisions of a constant-speed ego in G_φ's highway scenes, 33 were with an object that
+    /// had just appeared, most within 20 m; the held-out goal rate was 25.8% with a 2 m
+    /// clearance and 40.8% with 50 m. Objects on their logged clocks enter as the log has
+    /// them. 0 and 0 leave only overlaps gated.
+    pub spawn_clearance_m: f32,
+    /// See `spawn_clearance_m` (default 2 s).
+    pub spawn_headway_s: f32,
 }
 
 impl Default for SimConfig {
@@ -189,6 +205,8 @@ impl Default for SimConfig {
             traffic: Traffic::Log,
             offroad_ends_episode: false,
             reward: RewardConfig::default(),
+            spawn_clearance_m: ObsLayout::RADIUS_M,
+            spawn_headway_s: 2.0,
         }
     }
 }
@@ -213,6 +231,11 @@ impl SimConfig {
         }
         if !(self.goal_radius_m > 0.0 && self.goal_radius_m.is_finite()) {
             errs.push(format!("goal_radius_m must be positive, got {}", self.goal_radius_m));
+        }
+        for (k, v) in [("spawn_clearance_m", self.spawn_clearance_m), ("spawn_headway_s", self.spawn_headway_s)] {
+            if !(v.is_finite() && (0.0..=100.0).contains(&v)) {
+                errs.push(format!("{k} must be in [0, 100], got {v}"));
+            }
         }
         for (k, v) in [
             ("reward.collision", self.reward.collision),

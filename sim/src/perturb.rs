@@ -381,7 +381,9 @@ mod tests {
         let scene = lead_scene();
         let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.0, dt_s: 1.0 }], EgoPerturbation::default())
             .unwrap();
-        let mut w = World::new(SimConfig::default(), &apply(&scene, &z).unwrap());
+        // The clock alone: no spawn gate beyond overlaps (the lead enters 20 m ahead).
+        let cfg = SimConfig { spawn_clearance_m: 0.0, spawn_headway_s: 0.0, ..SimConfig::default() };
+        let mut w = World::new(cfg, &apply(&scene, &z).unwrap());
         let mut absent = 0;
         let mut first_present = None;
         let keep = crate::world::dynamics::encode_action(0.0, 0.0);
@@ -396,8 +398,8 @@ mod tests {
         assert_eq!(absent, 10);
         assert_eq!(first_present, Some(10));
         // It appears where its log was at the episode start.
-        let w0 = World::new(SimConfig::default(), &apply(&scene, &Perturbation::ZERO).unwrap());
-        let mut w = World::new(SimConfig::default(), &apply(&scene, &z).unwrap());
+        let w0 = World::new(cfg, &apply(&scene, &Perturbation::ZERO).unwrap());
+        let mut w = World::new(cfg, &apply(&scene, &z).unwrap());
         for _ in 0..10 {
             w.step(&[keep]);
         }

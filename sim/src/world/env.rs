@@ -333,7 +333,18 @@ impl World {
 
     #[inline]
     fn place_log_object(&mut self, j: usize, k: usize) {
-        match replay(&self.scene.objects, j, k, self.clock_dv[j], self.clock_shift_steps[j]) {
+        let mut state = replay(&self.scene.objects, j, k, self.clock_dv[j], self.clock_shift_steps[j]);
+        if let Some(s) = &state
+            && k > 0
+            && !self.present[j]
+            && (self.clock_dv[j] != 0.0 || self.clock_shift_steps[j] != 0.0)
+            && self.entry_blocked(j, s)
+        {
+            // The spawn gate (`SimConfig::spawn_clearance_m`): wait a step at the entry point.
+            self.clock_shift_steps[j] += 1.0;
+            state = None;
+        }
+        match state {
             Some(s) => {
                 self.x[j] = s.x;
                 self.y[j] = s.y;
@@ -345,6 +356,34 @@ impl World {
             }
             None => self.present[j] = false,
         }
+    }
+
+    /// Would object `j`, entering at `s`, come within the spawn gate's margin of a controlled
+    /// agent still driving? The margin is `spawn_clearance_m` plus `spawn_headway_s` times the
+    /// speed at which the two close in, on every side of `j`'s box.
+    fn entry_blocked(&self, j: usize, s: &super::replay::ReplayState) -> bool {
+        let o = &self.scene.objects;
+        for a in 0..self.agents.len() {
+            if self.done[a] {
+                continue;
+            }
+            let e = self.agents[a] as usize;
+            let (dx, dy) = (s.x - self.x[e], s.y - self.y[e]);
+            let d = (dx * dx + dy * dy).sqrt().max(1e-6);
+            let closing = (((self.vx[e] - s.vx) * dx + (self.vy[e] - s.vy) * dy) / d).max(0.0);
+            let g = self.cfg.spawn_clearance_m + self.cfg.spawn_headway_s * closing;
+            // Quick reject: farther apart than both bounding circles and the margin.
+            let re = 0.5 * (o.length[e] * o.length[e] + o.width[e] * o.width[e]).sqrt();
+            let rj = 0.5 * (o.length[j] * o.length[j] + o.width[j] * o.width[j]).sqrt();
+            if d > re + rj + g * std::f32::consts::SQRT_2 {
+                continue;
+            }
+            let grown = Obb::new(s.x, s.y, s.heading, o.length[j] + 2.0 * g, o.width[j] + 2.0 * g);
+            if grown.intersects(&self.obb(e, false)) {
+                return true;
+            }
+        }
+        false
     }
 
     /// Load (and so bring into cache) what the next [`World::step`] reads first: the log frames
@@ -755,6 +794,66 @@ mod tests {
             hit |= w.events[0].collided_with.is_some();
         }
         (hit, w.x[0] - w.x[1] - 4.5)
+    }
+
+    /// First episode step at which object 1 is present, with the ego holding its log speed.
+    fn first_present(cars: &[Car], z: &Perturbation, cfg: SimConfig) -> (Option<usize>, f32) {
+        let scene = compile(&straight_road(cars, 5.5));
+        let mut w = World::new(cfg, &apply(&scene, z).unwrap());
+        let keep = encode_action(0.0, 0.0);
+        while !w.is_over() {
+            w.step(&[keep]);
+            if w.present[1] {
+                return (Some(w.step_idx), w.x[1]);
+            }
+        }
+        (None, f32::NAN)
+    }
+
+    fn delayed(dt_s: f32) -> Perturbation {
+        Perturbation::new(&[crate::perturb::ObjectPerturbation { obj: 1, dv: 0.0, dt_s }], Default::default()).unwrap()
+    }
+
+    #[test]
+    fn spawn_gate_holds_a_delayed_lead_until_the_ego_is_clear() {
+        // Ego at x = 10 m at t₀, lead at 40 m, both 10 m/s; the lead delayed 3 s would appear at
+        // x = 40 at step 30, exactly where the ego then is. Same speeds: no closing, so the
+        // margin is the 2 m clearance; the grown lead box (4.5 + 2·2 m long) clears the ego's
+        // (4.5 m) once x_ego − 40 > 4.25 + 2.25 = 6.5, i.e. 10 + k > 46.5: k = 37. It enters
+        // where its log starts.
+        let cars = [Car::at(0.0, 0.0, 10.0), Car::at(30.0, 0.0, 10.0)];
+        let scene = compile(&straight_road(&cars, 5.5));
+        let x_t0 = World::new(SimConfig::default(), &apply(&scene, &Perturbation::ZERO).unwrap()).x[1];
+        for traffic in [Traffic::Log, Traffic::Reactive] {
+            // By default the margin is the 50 m observation radius: the ego, at x = 90 by the
+            // end, never gets 50 + 4.5 m clear of the entry point, so the lead never appears.
+            let default = SimConfig { traffic, ..SimConfig::default() };
+            assert_eq!(first_present(&cars, &delayed(3.0), default).0, None, "{traffic:?}");
+            let cfg = SimConfig { spawn_clearance_m: 2.0, ..default };
+            let (k, x) = first_present(&cars, &delayed(3.0), cfg);
+            assert_eq!(k, Some(37), "{traffic:?}");
+            assert_eq!(x, x_t0, "{traffic:?}");
+            // With no margin only an overlap holds it: 10 + k − 40 > 4.5, k = 35.
+            let off = SimConfig { spawn_clearance_m: 0.0, spawn_headway_s: 0.0, ..cfg };
+            assert_eq!(first_present(&cars, &delayed(3.0), off).0, Some(35), "{traffic:?}");
+        }
+        // Objects on their logged clocks are never held: unperturbed, the lead is there at t₀.
+        assert_eq!(first_present(&cars, &Perturbation::ZERO, SimConfig::default()).0, Some(1));
+    }
+
+    #[test]
+    fn spawn_gate_margin_grows_with_the_closing_speed() {
+        // Ego 20 m/s from x = 20 m at t₀; a slower lead (10 m/s) at x = 50 m, delayed 1 s: at
+        // step 10 the ego is at 40, 10 m behind the entry point, closing at 10 m/s. With the 2 s
+        // headway the margin is 2 + 2·10 = 22 m and it is held; the ego drives past, and the
+        // lead enters once the ego is 6.5 m beyond it (no closing then): 40 + 2(k − 10) > 56.5,
+        // k = 19. Without the headway term the 2 m margin (6.5 m centre to centre) lets it in at
+        // step 10.
+        let cars = [Car::at(0.0, 0.0, 20.0), Car::at(40.0, 0.0, 10.0)];
+        let cfg = SimConfig { spawn_clearance_m: 2.0, ..SimConfig::default() };
+        assert_eq!(first_present(&cars, &delayed(1.0), cfg).0, Some(19));
+        let no_headway = SimConfig { spawn_headway_s: 0.0, ..cfg };
+        assert_eq!(first_present(&cars, &delayed(1.0), no_headway).0, Some(10));
     }
 
     #[test]
