@@ -62,7 +62,9 @@ enum Cmd {
     Render {
         /// A scene file, or a generated scene id such as gen/cut_in/7.
         scene: String,
-        /// A perturbation z as JSON: {"objects":[{"obj":1,"dv":0.5,"dt_s":1.0}],"ego":{"ds_m":2.0}}
+        /// A JSON file holding a perturbation z, e.g.
+        /// {"objects":[{"obj":1,"dv":0.5,"dt_s":1.0}],"ego":{"ds_m":2.0}}; it must be within the
+        /// default z_max (ARCHITECTURE §3).
         #[arg(long)]
         perturb: Option<PathBuf>,
         /// Roll out this policy and draw its traces.
@@ -81,6 +83,7 @@ enum Cmd {
     /// Roll out a scene and log per-step states, threat components, events and metrics.
     Rollout {
         scene: String,
+        /// A JSON file holding a perturbation z (as for `render`), within the default z_max.
         #[arg(long)]
         perturb: Option<PathBuf>,
         #[arg(long, value_enum, default_value = "expert")]
@@ -198,6 +201,8 @@ fn read_perturbation(p: Option<&Path>) -> Result<Option<Perturbation>> {
     let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
     let z: Perturbation =
         serde_json::from_str(&text).with_context(|| format!("{}: not a valid perturbation", p.display()))?;
+    let zmax = tpsp_sim::ZMax::default();
+    anyhow::ensure!(z.within(&zmax), "{}: z exceeds z_max {zmax:?} (ARCHITECTURE §3); nothing is clipped", p.display());
     Ok(Some(z))
 }
 
