@@ -7,10 +7,11 @@ use tpsp_policy::Policy;
 use tpsp_sim::SimConfig;
 use tpsp_sim::metrics::CollisionKind;
 use tpsp_sim::metrics::interval::{Interval, interval};
-use tpsp_sim::perturb::{Perturbation, apply};
+use tpsp_sim::perturb::{EpisodeInit, Perturbation, apply};
 use tpsp_sim::rng::Rng;
 use tpsp_sim::source::SceneSource;
-use tpsp_sim::vec_env::{EpisodeStart, VecEnv};
+use tpsp_sim::threat::ThreatConfig;
+use tpsp_sim::vec_env::{EpisodeStart, FinishedEpisode, VecEnv};
 
 /// One evaluated episode.
 #[derive(Clone, Debug, Serialize)]
@@ -142,24 +143,79 @@ pub fn evaluate(
             starts.push((source.id(idx)?, apply(&scene, &Perturbation::ZERO)?));
         }
     }
-    let episodes = starts.len();
+    evaluate_starts(policy, policy_version, spec, starts, sim, threads, sample)
+}
+
+/// The episodes of [`rollouts`] as evaluation records.
+fn records(starts: &[(String, EpisodeInit)], finished: &[Rollout]) -> Vec<EvalEpisode> {
+    starts
+        .iter()
+        .zip(finished)
+        .map(|((id, _), r)| {
+            let f = &r.episode;
+            let m = f.metrics.unwrap_or_default();
+            EvalEpisode {
+                scene_id: id.clone(),
+                episode_return: f.ego_return,
+                length: f.length,
+                goal: f.goal,
+                collided: f.collided,
+                off_road: f.off_road,
+                collision_kind: m.collision_kind,
+                at_fault: f.collided && m.at_fault,
+                collided_vru: f.collided && m.collided_vru,
+                nc: m.nc,
+                dac: m.dac,
+                ttc: m.ttc,
+                ep: m.ep,
+                km: m.km,
+            }
+        })
+        .collect()
+}
+
+/// One finished episode of [`rollouts`], with its threat ξ when it was asked for.
+#[derive(Clone, Copy, Debug)]
+pub struct Rollout {
+    pub episode: FinishedEpisode,
+    pub xi: Option<f32>,
+}
+
+/// Run one episode from each of `inits` (in order; at most 32 at a time) with `policy`, greedy
+/// or sampled from `Rng::new(seed)`, with the safety metrics tracked; with `threat`, also the
+/// ego's step threat, summed up as ξ (ARCHITECTURE §5). Deterministic whatever `threads`.
+pub fn rollouts(
+    policy: &Policy,
+    inits: &[&EpisodeInit],
+    sim: SimConfig,
+    threads: usize,
+    sample: Option<u64>,
+    threat: Option<ThreatConfig>,
+) -> anyhow::Result<Vec<Rollout>> {
+    let episodes = inits.len();
+    anyhow::ensure!(episodes > 0, "no episodes to run");
     let num_envs = episodes.min(32);
     // Env e runs episodes e, e + E, e + 2E, …; `running[e]` is the index of its current one.
     let mut running: Vec<usize> = vec![0; num_envs];
     let mut next = 0usize;
+    let track = threat.is_some();
     let mut start_next = |e: usize, running: &mut Vec<usize>| -> EpisodeStart {
         let k = next.min(episodes - 1);
         next += 1;
         running[e] = k;
-        EpisodeStart::new(starts[k].1.clone(), k as u64)
+        EpisodeStart { track_threat: track, ..EpisodeStart::new(inits[k].clone(), k as u64) }
     };
     let mut venv = VecEnv::new(SimConfig { control: tpsp_sim::Control::Sdc, ..sim }, num_envs, 1, threads, |e| {
         start_next(e, &mut running)
     })?;
+    if let Some(cfg) = threat {
+        // The first episodes have not stepped: their c_0 is recomputed under `cfg`.
+        venv.set_threat_config(cfg);
+    }
     venv.track_metrics();
     let mut actions = vec![0u16; num_envs];
     let (mut logp, mut value) = (vec![0.0f32; num_envs], vec![0.0f32; num_envs]);
-    let mut results: Vec<Option<EvalEpisode>> = vec![None; episodes];
+    let mut results: Vec<Option<Rollout>> = vec![None; episodes];
     let mut ended_k: Vec<usize> = Vec::new();
     let mut rng = sample.map(Rng::new);
     while results.iter().any(Option::is_none) {
@@ -176,26 +232,30 @@ pub fn evaluate(
             if results[k].is_some() {
                 continue;
             }
-            let m = f.metrics.unwrap_or_default();
-            results[k] = Some(EvalEpisode {
-                scene_id: starts[k].0.clone(),
-                episode_return: f.ego_return,
-                length: f.length,
-                goal: f.goal,
-                collided: f.collided,
-                off_road: f.off_road,
-                collision_kind: m.collision_kind,
-                at_fault: f.collided && m.at_fault,
-                collided_vru: f.collided && m.collided_vru,
-                nc: m.nc,
-                dac: m.dac,
-                ttc: m.ttc,
-                ep: m.ep,
-                km: m.km,
-            });
+            let xi = threat.map(|cfg| tpsp_sim::threat::threat(venv.finished_threat(f.env_idx), &cfg));
+            results[k] = Some(Rollout { episode: *f, xi });
         }
     }
-    let out: Vec<EvalEpisode> = results.into_iter().flatten().collect();
+    Ok(results.into_iter().flatten().collect())
+}
+
+/// Evaluate `policy` on one episode from each of `starts` (scene id, start), as [`evaluate`].
+pub fn evaluate_starts(
+    policy: &Policy,
+    policy_version: u64,
+    spec: &str,
+    starts: Vec<(String, EpisodeInit)>,
+    sim: SimConfig,
+    threads: usize,
+    sample: Option<u64>,
+) -> anyhow::Result<EvalReport> {
+    let inits: Vec<&EpisodeInit> = starts.iter().map(|(_, i)| i).collect();
+    let done = rollouts(policy, &inits, sim, threads, sample, None)?;
+    Ok(report(policy_version, spec, sample, records(&starts, &done)))
+}
+
+/// Means, the collision split and the 95% bootstrap intervals of evaluated episodes.
+pub fn report(policy_version: u64, spec: &str, sample: Option<u64>, out: Vec<EvalEpisode>) -> EvalReport {
     let n = out.len() as f64;
     let pct = |f: &dyn Fn(&EvalEpisode) -> f64| 100.0 * out.iter().map(f).sum::<f64>() / n;
     let ci = |f: &dyn Fn(&EvalEpisode) -> f64| interval(&out.iter().map(f).collect::<Vec<_>>()).scaled(100.0);
@@ -211,7 +271,7 @@ pub fn evaluate(
         off_road: ci(&|e| e.off_road as u8 as f64),
     };
     let i = &intervals;
-    Ok(EvalReport {
+    EvalReport {
         policy_version,
         scenes: spec.to_string(),
         actions: sample.map_or_else(|| "greedy".to_string(), |s| format!("sampled (seed {s})")),
@@ -232,7 +292,7 @@ pub fn evaluate(
         mean_return: out.iter().map(|e| e.episode_return as f64).sum::<f64>() / n,
         km: out.iter().map(|e| e.km as f64).sum(),
         per_episode: out,
-    })
+    }
 }
 
 #[cfg(test)]

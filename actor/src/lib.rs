@@ -3,6 +3,7 @@
 
 #![forbid(unsafe_code)]
 
+pub mod bench;
 pub mod collect;
 pub mod eval;
 pub mod perturb;

@@ -64,6 +64,57 @@ enum Cmd {
         #[arg(long)]
         all_egos: bool,
     },
+    /// The two-stage benchmark (issue #16): stage 1 on held-out scenes (and the real scenes
+    /// where present), stage 2 on the frozen hard perturbations of a stage-2 file.
+    Bench {
+        #[arg(long)]
+        policy: std::path::PathBuf,
+        /// The stage-2 set (one {"scene", "z"} per line).
+        #[arg(long, default_value = tpsp_actor::bench::STAGE2_FILE)]
+        stage2: std::path::PathBuf,
+        /// Stage-1 generated scenes (one greedy episode each).
+        #[arg(long, default_value = tpsp_actor::bench::STAGE_SCENES)]
+        scenes: String,
+        /// Write bench.json and bench.md into this folder.
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+        #[arg(long, default_value = "default")]
+        obs: String,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, default_value = "reactive")]
+        traffic: String,
+        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+        offroad_ends_episode: bool,
+    },
+    /// Find the stage-2 set: a per-scene cross-entropy search for the z that maximises the
+    /// reference policy's threat ξ (see `tpsp_actor::bench::search`). Deterministic given
+    /// --seed and the policy.
+    Stage2Search {
+        /// The reference policy checkpoint.
+        #[arg(long)]
+        policy: std::path::PathBuf,
+        #[arg(long, default_value = tpsp_actor::bench::STAGE_SCENES)]
+        scenes: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 16)]
+        population: usize,
+        #[arg(long, default_value_t = 4)]
+        iterations: usize,
+        #[arg(long, default_value_t = 4)]
+        elites: usize,
+        #[arg(long)]
+        out: std::path::PathBuf,
+        #[arg(long, default_value = "default")]
+        obs: String,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, default_value = "reactive")]
+        traffic: String,
+        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+        offroad_ends_episode: bool,
+    },
 }
 
 #[derive(clap::Args, Debug)]
@@ -85,6 +136,25 @@ fn main() -> std::process::ExitCode {
         Cmd::Eval { policy, scenes, episodes, out, obs, threads, sample, traffic, offroad_ends_episode, all_egos } => {
             let sim = (traffic.as_str(), offroad_ends_episode);
             eval(&policy, &scenes, episodes, out.as_deref(), &obs, threads, sample, sim, all_egos)
+        }
+        Cmd::Bench { policy, stage2, scenes, out, obs, threads, traffic, offroad_ends_episode } => {
+            bench(&policy, &stage2, &scenes, out.as_deref(), &obs, threads, (&traffic, offroad_ends_episode))
+        }
+        Cmd::Stage2Search {
+            policy,
+            scenes,
+            seed,
+            population,
+            iterations,
+            elites,
+            out,
+            obs,
+            threads,
+            traffic,
+            offroad_ends_episode,
+        } => {
+            let cfg = tpsp_actor::bench::SearchConfig { population, iterations, elites, seed, ..Default::default() };
+            stage2_search(&policy, &scenes, cfg, &out, &obs, threads, (&traffic, offroad_ends_episode))
         }
     };
     match result {
@@ -455,5 +525,144 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     }
     tracing::info!(seq, phases = %phases.fractions(), "stopping");
     drop(rt);
+    Ok(())
+}
+
+/// The policy of a checkpoint, and the sim settings an evaluation runs under.
+fn load_policy(
+    policy: &std::path::Path,
+    obs: &str,
+    (traffic, offroad_ends_episode): (&str, bool),
+) -> Result<(Policy, u64, tpsp_sim::SimConfig)> {
+    let traffic =
+        tpsp_sim::Traffic::parse(traffic).with_context(|| format!("unknown --traffic {traffic:?} (log | reactive)"))?;
+    let layout =
+        tpsp_sim::ObsLayout::preset(obs).with_context(|| format!("unknown --obs {obs:?} (default | gpudrive)"))?;
+    let bytes = std::fs::read(policy).with_context(|| format!("reading {}", policy.display()))?;
+    let (p, meta) = Policy::from_snapshot(&bytes, &layout, &Device::Cpu)
+        .with_context(|| format!("loading {}", policy.display()))?;
+    let sim = tpsp_sim::SimConfig { obs: layout, traffic, offroad_ends_episode, ..Default::default() };
+    Ok((p, meta.policy_version, sim))
+}
+
+/// The stage-1 starts of a generated source: one unperturbed episode per scene.
+fn stage1_starts(source: &SceneSource) -> Result<Vec<(String, tpsp_sim::perturb::EpisodeInit)>> {
+    (0..source.len()).map(|i| Ok((source.id(i)?, apply(&source.get(i)?, &Perturbation::ZERO)?))).collect()
+}
+
+fn bench(
+    policy: &std::path::Path,
+    stage2: &std::path::Path,
+    scenes: &str,
+    out: Option<&std::path::Path>,
+    obs: &str,
+    threads: usize,
+    sim: (&str, bool),
+) -> Result<()> {
+    use tpsp_actor::bench;
+    let (p, version, sim) = load_policy(policy, obs, sim)?;
+    let bytes = std::fs::read(stage2).with_context(|| format!("reading the stage-2 set {}", stage2.display()))?;
+    let hash = bench::content_hash(&bytes);
+    let text = String::from_utf8(bytes).with_context(|| format!("{}: not UTF-8", stage2.display()))?;
+    let file = stage2.display().to_string();
+    let entries = bench::parse_stage2(&file, &text, &tpsp_sim::ZMax::default())?;
+    println!("stage-2 set {file}: {} scenes, {hash}", entries.len());
+    let source = SceneSource::parse(scenes)?;
+    let s1 = stage1_starts(&source)?;
+    // The real scenes, read in place: every controllable vehicle is the ego once.
+    let real_files = tpsp_sim::source::real_scene_files();
+    let real = if real_files.is_empty() {
+        println!(
+            "no real scenes in {} (set TPSP_DATA_DIR); stage 1 is the generated scenes only",
+            tpsp_sim::source::real_scene_dir().display()
+        );
+        None
+    } else {
+        let dir = format!("dir:{}", tpsp_sim::source::real_scene_dir().display());
+        let src = SceneSource::parse(&dir)?;
+        let mut starts = Vec::new();
+        for idx in 0..src.len() {
+            let scene = src.get(idx)?;
+            for j in (0..scene.objects.num_objects).filter(|&j| scene.controllable(j)) {
+                let v = std::sync::Arc::new(scene.with_ego(j));
+                starts.push((v.id.clone(), apply(&v, &Perturbation::ZERO)?));
+            }
+        }
+        Some((dir, starts))
+    };
+    let (stage1, stage1_real, stage2r) = bench::bench(
+        &p,
+        version,
+        (scenes, s1),
+        real.as_ref().map(|(d, s)| (d.as_str(), s.clone())),
+        (&file, &hash, entries),
+        sim,
+        threads,
+    )?;
+    let report = bench::BenchReport {
+        policy: policy.display().to_string(),
+        policy_version: version,
+        stage2_file: file,
+        stage2_hash: hash,
+        stage1,
+        stage1_real,
+        stage2: stage2r,
+    };
+    let md = report.markdown();
+    print!("{md}");
+    if let Some(dir) = out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let json = dir.join("bench.json");
+        std::fs::write(&json, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", json.display()))?;
+        std::fs::write(dir.join("bench.md"), &md).with_context(|| format!("writing {}", dir.display()))?;
+        println!("wrote {} and bench.md", json.display());
+    }
+    Ok(())
+}
+
+fn stage2_search(
+    policy: &std::path::Path,
+    scenes: &str,
+    cfg: tpsp_actor::bench::SearchConfig,
+    out: &std::path::Path,
+    obs: &str,
+    threads: usize,
+    sim: (&str, bool),
+) -> Result<()> {
+    use tpsp_actor::bench;
+    let (p, version, sim) = load_policy(policy, obs, sim)?;
+    let source = SceneSource::parse(scenes)?;
+    let list: Vec<(String, std::sync::Arc<tpsp_sim::scene::Scene>)> =
+        (0..source.len()).map(|i| Ok((source.id(i)?, source.get(i)?))).collect::<Result<_>>()?;
+    anyhow::ensure!(list.iter().all(|(id, _)| id.starts_with("gen/")), "the stage-2 set holds generated scenes only");
+    println!(
+        "stage-2 search: reference policy v{version} ({}), {} scenes, population {}, {} iterations, {} elites, seed {}",
+        policy.display(),
+        list.len(),
+        cfg.population,
+        cfg.iterations,
+        cfg.elites,
+        cfg.seed
+    );
+    let threat = tpsp_sim::threat::ThreatConfig { accountable_only: true, ..Default::default() };
+    let t0 = std::time::Instant::now();
+    let entries = bench::search(&p, &list, &tpsp_sim::ZMax::default(), threat, sim, threads, cfg, |it, mean| {
+        println!("  iteration {it}/{}: mean best ξ {mean:.4} ({:.0} s)", cfg.iterations, t0.elapsed().as_secs_f64());
+    })?;
+    let text = bench::stage2_text(&entries);
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    std::fs::write(out, &text).with_context(|| format!("writing {}", out.display()))?;
+    let gain: Vec<f32> = entries.iter().filter_map(|e| Some(e.xi? - e.xi_org?)).collect();
+    println!(
+        "wrote {} ({} of {} scenes, mean Δξ {:.4}), {}",
+        out.display(),
+        entries.len(),
+        list.len(),
+        gain.iter().sum::<f32>() / gain.len().max(1) as f32,
+        bench::content_hash(text.as_bytes())
+    );
     Ok(())
 }
