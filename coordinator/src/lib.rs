@@ -7,6 +7,7 @@
 #![forbid(unsafe_code)]
 
 pub mod buffer;
+pub mod experiment;
 pub mod http;
 pub mod ladder;
 pub mod plot;

@@ -17,7 +17,14 @@ use tpsp_proto::v1;
 use tpsp_sim::source::SceneSource;
 
 /// The embedded default run: full TPSP on generated scenes with the single_host preset.
+mod experiment_run;
 mod ladder_run;
+
+/// Paths the benchmark shares with `actor bench`.
+mod tpsp_actor_paths {
+    pub const STAGE2_FILE: &str = "bench/two_stage/stage2.jsonl";
+    pub const STAGE_SCENES: &str = "gen:*@100000..100100";
+}
 
 const DEFAULT_CONFIG: &str = include_str!("../../configs/tpsp.toml");
 
@@ -100,8 +107,55 @@ enum Cmd {
         #[arg(long = "set")]
         sets: Vec<String>,
     },
-    /// Write PNG learning curves of a run directory to RUN_DIR/plots/.
-    Plot { run_dir: PathBuf },
+    /// Write PNG learning curves of a run directory to RUN_DIR/plots/; with several run
+    /// directories, also one overlay of them all (goal, at-fault collision, return, entropy
+    /// against env steps) to --out.
+    Plot {
+        #[arg(required = true)]
+        run_dirs: Vec<PathBuf>,
+        /// The overlay PNG (default: overlay.png in the current directory).
+        #[arg(long, default_value = "overlay.png")]
+        out: PathBuf,
+    },
+    /// The two-stage safety benchmark of a policy checkpoint (runs `actor bench`): stage 1 on
+    /// the held-out generated scenes (and the real scenes where present), stage 2 on the same
+    /// scenes with the frozen hard perturbations of bench/two_stage/stage2.jsonl.
+    Bench {
+        #[arg(long)]
+        policy: PathBuf,
+        /// The run config whose sim settings (traffic, off-road rule) the episodes use
+        /// (default: the embedded configs/tpsp.toml, the same for every method config).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value = tpsp_actor_paths::STAGE2_FILE)]
+        stage2: PathBuf,
+        #[arg(long, default_value = tpsp_actor_paths::STAGE_SCENES)]
+        scenes: String,
+        /// Write bench.json and bench.md here (default: next to the policy).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// The ablation grid: each config at each seed trained at one budget, then benchmarked;
+    /// writes OUT/summary.md and OUT/fig3.png. Resumable: finished cells are skipped.
+    Experiment {
+        /// Comma-separated config names in configs/ (or .toml paths).
+        #[arg(long, default_value = "vanilla_ppo,random_perturbation,tpsp_no_pa,tpsp")]
+        configs: String,
+        /// Seeds 1..=N.
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// The budget of every cell (default: each config's run.env_steps, which is the same).
+        #[arg(long)]
+        env_steps: Option<u64>,
+        #[arg(long)]
+        out: PathBuf,
+        /// The config the steps-to-reach target comes from.
+        #[arg(long, default_value = "vanilla_ppo")]
+        baseline: String,
+        /// Override one key in every cell (repeatable).
+        #[arg(long = "set")]
+        sets: Vec<String>,
+    },
     /// Show a running coordinator's stats.
     Stats {
         #[arg(long, default_value = "http://127.0.0.1:50061")]
@@ -164,12 +218,32 @@ fn run() -> Result<()> {
                 bail!("some rungs failed")
             }
         }
-        Cmd::Plot { run_dir } => {
-            let (_, ranges) = tpsp_coordinator::plot::plot(&run_dir)?;
-            for r in ranges {
-                println!("{r}");
+        Cmd::Plot { run_dirs, out } => {
+            for run_dir in &run_dirs {
+                let (_, ranges) = tpsp_coordinator::plot::plot(run_dir)?;
+                for r in ranges {
+                    println!("{r}");
+                }
+            }
+            if run_dirs.len() > 1 {
+                tpsp_coordinator::plot::overlay_runs(&run_dirs, &out)?;
+                println!("overlay of {} runs: {}", run_dirs.len(), out.display());
             }
             Ok(())
+        }
+        Cmd::Bench { policy, config, stage2, scenes, out } => {
+            let cfg = match &config {
+                Some(p) => {
+                    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+                    RunConfig::from_layers(&[&text], &[])?
+                }
+                None => RunConfig::from_layers(&[DEFAULT_CONFIG], &[])?,
+            };
+            let out = out.unwrap_or_else(|| policy.parent().map(Path::to_path_buf).unwrap_or_default());
+            run_bench(&policy, &cfg, &stage2, &scenes, &out)
+        }
+        Cmd::Experiment { configs, seeds, env_steps, out, baseline, sets } => {
+            experiment_run::experiment(&configs, seeds, env_steps, &out, &baseline, &sets)
         }
     }
 }
@@ -629,6 +703,21 @@ fn run_eval(
     let status = cmd.status().with_context(|| format!("starting {}", actor.display()))?;
     if !status.success() {
         bail!("actor eval failed ({status})");
+    }
+    Ok(())
+}
+
+/// Run `actor bench` as a child process under `cfg`'s sim settings, its tables on our stdout.
+fn run_bench(policy: &Path, cfg: &RunConfig, stage2: &Path, scenes: &str, out: &Path) -> Result<()> {
+    let actor = sibling_binary("actor");
+    let mut cmd = std::process::Command::new(&actor);
+    cmd.args(["bench", "--policy"]).arg(policy).arg("--stage2").arg(stage2);
+    cmd.args(["--scenes", scenes, "--traffic", cfg.sim.traffic.as_str()]);
+    cmd.args(["--offroad-ends-episode", if cfg.sim.offroad_ends_episode { "true" } else { "false" }]);
+    cmd.arg("--out").arg(out);
+    let status = cmd.status().with_context(|| format!("starting {}", actor.display()))?;
+    if !status.success() {
+        bail!("actor bench failed ({status})");
     }
     Ok(())
 }

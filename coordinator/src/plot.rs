@@ -146,6 +146,209 @@ fn chart(pts: &[(f64, f64)], name: &str, x_name: &str, out_dir: &Path) -> anyhow
     Ok((file, range))
 }
 
+/// One line of an overlay chart: a mean and, optionally, a band (lo, hi) at each x.
+#[derive(Clone, Debug)]
+pub struct Series {
+    pub name: String,
+    pub points: Vec<(f64, f64)>,
+    pub band: Option<Vec<(f64, f64)>>,
+}
+
+/// One panel of an overlay chart.
+#[derive(Clone, Debug)]
+pub struct Panel {
+    pub title: String,
+    pub x_label: String,
+    pub series: Vec<Series>,
+}
+
+/// Line colours of overlay series, in order (then repeated).
+const PALETTE: [(u8, u8, u8); 6] =
+    [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207)];
+
+/// Round tick positions covering [lo, hi]: about `n` steps of 1, 2 or 5 × 10^k.
+pub fn ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+    if !(hi > lo) || !lo.is_finite() || !hi.is_finite() {
+        return vec![lo];
+    }
+    let raw = (hi - lo) / n.max(1) as f64;
+    let mag = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 5.0, 10.0].iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(10.0 * mag);
+    let first = (lo / step).ceil() as i64;
+    let last = (hi / step).floor() as i64;
+    (first..=last).map(|i| i as f64 * step).collect()
+}
+
+/// Overlay panels side by side in one PNG: each with its series (a line per series, a shaded
+/// band where given), ticks with labels and a grid on both axes, and one legend below.
+pub fn overlay(panels: &[Panel], file: &Path) -> anyhow::Result<()> {
+    anyhow::ensure!(!panels.is_empty(), "nothing to draw");
+    let (pw, ph) = (520.0f32, 360.0f32);
+    let names: Vec<&str> = panels[0].series.iter().map(|s| s.name.as_str()).collect();
+    let legend_h = 24.0 * names.len().div_ceil(3) as f32 + 12.0;
+    let (w, h) = (pw * panels.len() as f32, ph + legend_h);
+    let mut pm = Pixmap::new(w as u32, h as u32).ok_or_else(|| anyhow::anyhow!("cannot allocate a pixmap"))?;
+    pm.fill(Color::from_rgba8(255, 255, 255, 255));
+    let mut paint = Paint { anti_alias: true, ..Default::default() };
+    let (ml, mr, mt, mb) = (84.0f32, 16.0f32, 34.0f32, 52.0f32);
+    for (pi, panel) in panels.iter().enumerate() {
+        let ox = pi as f32 * pw;
+        let all = panel.series.iter().flat_map(|s| {
+            s.points
+                .iter()
+                .copied()
+                .chain(s.band.iter().flatten().zip(&s.points).flat_map(|(&(lo, hi), &(x, _))| [(x, lo), (x, hi)]))
+        });
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        for (x, y) in all.filter(|p| p.0.is_finite() && p.1.is_finite()) {
+            (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+        }
+        if !x0.is_finite() {
+            continue;
+        }
+        if y1 - y0 < 1e-12 {
+            (y0, y1) = (y0 - 0.5, y1 + 0.5);
+        }
+        let pad = 0.05 * (y1 - y0);
+        (y0, y1) = (y0 - pad, y1 + pad);
+        if x1 - x0 < 1e-12 {
+            x1 = x0 + 1.0;
+        }
+        let sx = |x: f64| ox + ml + ((x - x0) / (x1 - x0)) as f32 * (pw - ml - mr);
+        let sy = |y: f64| ph - mb - ((y - y0) / (y1 - y0)) as f32 * (ph - mt - mb);
+        // Grid and ticks.
+        for (is_x, ts) in [(true, ticks(x0, x1, 5)), (false, ticks(y0, y1, 5))] {
+            for t in ts {
+                let mut pb = PathBuilder::new();
+                if is_x {
+                    pb.move_to(sx(t), mt);
+                    pb.line_to(sx(t), ph - mb + 4.0);
+                } else {
+                    pb.move_to(ox + ml - 4.0, sy(t));
+                    pb.line_to(ox + pw - mr, sy(t));
+                }
+                paint.set_color_rgba8(225, 225, 225, 255);
+                if let Some(p) = pb.finish() {
+                    pm.stroke_path(
+                        &p,
+                        &paint,
+                        &Stroke { width: 1.0, ..Default::default() },
+                        Transform::identity(),
+                        None,
+                    );
+                }
+                paint.set_color_rgba8(60, 60, 60, 255);
+                let label = fmt_num(t);
+                if is_x {
+                    draw_text(&mut pm, &paint, sx(t) - 0.5 * text_width(&label), ph - mb + 8.0, &label);
+                } else {
+                    draw_text(&mut pm, &paint, ox + ml - 8.0 - text_width(&label), sy(t) - 7.0, &label);
+                }
+            }
+        }
+        // Axes, title, x label.
+        paint.set_color_rgba8(90, 90, 90, 255);
+        let mut pb = PathBuilder::new();
+        pb.move_to(ox + ml, mt);
+        pb.line_to(ox + ml, ph - mb);
+        pb.line_to(ox + pw - mr, ph - mb);
+        if let Some(p) = pb.finish() {
+            pm.stroke_path(&p, &paint, &Stroke { width: 1.0, ..Default::default() }, Transform::identity(), None);
+        }
+        paint.set_color_rgba8(30, 30, 30, 255);
+        draw_text(&mut pm, &paint, ox + ml, 10.0, &panel.title);
+        draw_text(
+            &mut pm,
+            &paint,
+            ox + ml + 0.5 * (pw - ml - mr - text_width(&panel.x_label)),
+            ph - mb + 28.0,
+            &panel.x_label,
+        );
+        // Bands, then lines.
+        for (si, s) in panel.series.iter().enumerate() {
+            let (r, g, b) = PALETTE[si % PALETTE.len()];
+            if let Some(band) = &s.band {
+                let mut pb = PathBuilder::new();
+                for (i, (&(x, _), &(_, hi))) in s.points.iter().zip(band).enumerate() {
+                    if i == 0 {
+                        pb.move_to(sx(x), sy(hi));
+                    } else {
+                        pb.line_to(sx(x), sy(hi));
+                    }
+                }
+                for (&(x, _), &(lo, _)) in s.points.iter().zip(band).rev() {
+                    pb.line_to(sx(x), sy(lo));
+                }
+                pb.close();
+                paint.set_color_rgba8(r, g, b, 50);
+                if let Some(p) = pb.finish() {
+                    pm.fill_path(&p, &paint, tiny_skia::FillRule::Winding, Transform::identity(), None);
+                }
+            }
+            let mut pb = PathBuilder::new();
+            for (i, &(x, y)) in s.points.iter().enumerate() {
+                if i == 0 {
+                    pb.move_to(sx(x), sy(y));
+                } else {
+                    pb.line_to(sx(x), sy(y));
+                }
+            }
+            paint.set_color_rgba8(r, g, b, 255);
+            if let Some(p) = pb.finish() {
+                pm.stroke_path(&p, &paint, &Stroke { width: 2.0, ..Default::default() }, Transform::identity(), None);
+            }
+        }
+    }
+    // Legend: a colour swatch and the name of each series, three per row.
+    for (i, name) in names.iter().enumerate() {
+        let (r, g, b) = PALETTE[i % PALETTE.len()];
+        let (x, y) = (16.0 + (i % 3) as f32 * (w / 3.0).max(200.0), ph + 6.0 + (i / 3) as f32 * 24.0);
+        paint.set_color_rgba8(r, g, b, 255);
+        if let Some(rect) = tiny_skia::Rect::from_xywh(x, y + 3.0, 24.0, 8.0) {
+            pm.fill_rect(rect, &paint, Transform::identity(), None);
+        }
+        paint.set_color_rgba8(30, 30, 30, 255);
+        draw_text(&mut pm, &paint, x + 32.0, y, name);
+    }
+    pm.save_png(file).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    Ok(())
+}
+
+/// Learning curves of several runs overlaid (`coordinator plot A B …`): goal, at-fault
+/// collision, return and entropy against env steps, one line per run, to `out`.
+pub fn overlay_runs(run_dirs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
+    let mut runs = Vec::new();
+    for d in run_dirs {
+        let rows = RunDir::read_metrics(&d.join("metrics.csv"))
+            .map_err(|e| anyhow::anyhow!("{}/metrics.csv: {e}", d.display()))?;
+        let name = d.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| d.display().to_string());
+        runs.push((name, rows));
+    }
+    let xi = col("env_steps").unwrap_or(1);
+    let panels: Vec<Panel> = ["goal_rate", "collision_at_fault", "return", "entropy"]
+        .iter()
+        .filter_map(|m| {
+            let yi = col(m)?;
+            Some(Panel {
+                title: m.to_string(),
+                x_label: "env steps".into(),
+                series: runs
+                    .iter()
+                    .map(|(name, rows)| Series {
+                        name: name.clone(),
+                        points: rows
+                            .iter()
+                            .filter_map(|r| Some((r.get(xi).copied().flatten()?, r.get(yi).copied().flatten()?)))
+                            .collect(),
+                        band: None,
+                    })
+                    .collect(),
+            })
+        })
+        .collect();
+    overlay(&panels, out)
+}
+
 /// A compact label for an axis end: 3.04M, 41k, 123, 0.192, -36.2.
 fn fmt_num(v: f64) -> String {
     let a = v.abs();
@@ -183,6 +386,14 @@ fn glyph(c: char) -> [u8; GLYPH_H] {
         '.' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C],
         '-' => [0x00, 0x00, 0x00, 0x1F, 0x00, 0x00, 0x00],
         '_' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x1F],
+        '(' => [0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02],
+        ')' => [0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08],
+        '%' => [0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03],
+        '/' => [0x00, 0x01, 0x02, 0x04, 0x08, 0x10, 0x00],
+        ':' => [0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00],
+        ',' => [0x00, 0x00, 0x00, 0x00, 0x0C, 0x04, 0x08],
+        '+' => [0x00, 0x04, 0x04, 0x1F, 0x04, 0x04, 0x00],
+        '=' => [0x00, 0x00, 0x1F, 0x00, 0x1F, 0x00, 0x00],
         'a' => [0x00, 0x00, 0x0E, 0x01, 0x0F, 0x11, 0x0F],
         'b' => [0x10, 0x10, 0x16, 0x19, 0x11, 0x11, 0x1E],
         'c' => [0x00, 0x00, 0x0E, 0x10, 0x10, 0x11, 0x0E],
@@ -245,6 +456,48 @@ mod tests {
         let got: Vec<String> = [3_039_232.0, 40_960.0, 123.4, 12.34, -36.1955, 0.19147].map(fmt_num).to_vec();
         assert_eq!(got, ["3.04M", "41k", "123", "12.3", "-36.2", "0.191"]);
         assert_eq!(text_width("0.191"), 5.0 * 6.0 * PX);
+    }
+
+    #[test]
+    fn ticks_are_round() {
+        assert_eq!(ticks(0.0, 1.0, 5), [0.0, 0.2, 0.4, 0.6000000000000001, 0.8, 1.0]);
+        // (47 − 3)/4 = 11 per step: the next round step is 20.
+        assert_eq!(ticks(3.0, 47.0, 4), [20.0, 40.0]);
+        assert_eq!(ticks(2.0, 2.0, 5), [2.0]);
+    }
+
+    #[test]
+    fn overlay_draws_each_series_in_its_colour_with_a_legend() {
+        let dir = std::env::temp_dir().join(format!("tpsp-overlay-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let line = |k: f64| (0..20).map(|i| (i as f64, k * i as f64)).collect::<Vec<_>>();
+        let panel = Panel {
+            title: "rate".into(),
+            x_label: "km".into(),
+            series: vec![
+                Series {
+                    name: "a".into(),
+                    points: line(1.0),
+                    band: Some(line(1.0).iter().map(|p| (p.1 - 2.0, p.1 + 2.0)).collect()),
+                },
+                Series { name: "b".into(), points: line(0.5), band: None },
+            ],
+        };
+        let file = dir.join("o.png");
+        overlay(&[panel.clone(), panel], &file).unwrap();
+        let pm = Pixmap::load_png(&file).unwrap();
+        assert_eq!((pm.width(), pm.height()), (1040, 360 + 36));
+        let has = |(r, g, b): (u8, u8, u8)| {
+            (0..pm.height()).any(|y| {
+                (0..pm.width()).any(|x| {
+                    let p = pm.pixel(x, y).unwrap();
+                    (p.red(), p.green(), p.blue()) == (r, g, b)
+                })
+            })
+        };
+        assert!(has(PALETTE[0]) && has(PALETTE[1]), "both series' colours are drawn");
+        assert!(!has(PALETTE[2]), "no third series");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

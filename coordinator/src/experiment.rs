@@ -1,0 +1,292 @@
+//! `coordinator experiment`: the ablation grid (issue #16). Each cell is one config at one
+//! seed: a `coordinator up` run at the grid's budget, then the two-stage benchmark of its final
+//! policy. A cell whose `bench.json` exists is finished and skipped, so an interrupted grid
+//! goes on where it stopped. This module holds the pure parts: the cell list, the statistics
+//! over seeds, the steps-to-reach computation and `summary.md`.
+
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// One cell of the grid.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Cell {
+    /// The config's name (`vanilla_ppo`, or a path's file stem).
+    pub config: String,
+    /// The config file.
+    pub path: PathBuf,
+    pub seed: u64,
+}
+
+impl Cell {
+    /// `OUT/cells/<config>-s<seed>`.
+    pub fn dir(&self, out: &Path) -> PathBuf {
+        out.join("cells").join(format!("{}-s{}", self.config, self.seed))
+    }
+}
+
+/// The cells of `configs` (names in `configs/` or paths) × seeds 1..=`seeds`, seed-major: every
+/// config at seed 1 first, so an interrupted grid already compares them all.
+pub fn cells(configs: &str, seeds: u64) -> anyhow::Result<Vec<Cell>> {
+    anyhow::ensure!(seeds >= 1, "--seeds must be ≥ 1");
+    let mut named = Vec::new();
+    for c in configs.split(',').map(str::trim).filter(|c| !c.is_empty()) {
+        let path = if c.ends_with(".toml") { PathBuf::from(c) } else { PathBuf::from(format!("configs/{c}.toml")) };
+        anyhow::ensure!(path.is_file(), "config {c:?}: {} is not a file", path.display());
+        let config = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| c.to_string());
+        named.push((config, path));
+    }
+    anyhow::ensure!(!named.is_empty(), "--configs names no config");
+    Ok((1..=seeds)
+        .flat_map(|seed| {
+            named.iter().map(move |(config, path)| Cell { config: config.clone(), path: path.clone(), seed })
+        })
+        .collect())
+}
+
+/// Two-sided 97.5% quantiles of Student's t for 1..=30 degrees of freedom.
+const T975: [f64; 30] = [
+    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120,
+    2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+];
+
+/// Mean over seeds and the half-width of its 95% t-interval (None for a single seed).
+pub fn seed_interval(v: &[f64]) -> (f64, Option<f64>) {
+    let n = v.len();
+    if n == 0 {
+        return (f64::NAN, None);
+    }
+    let mean = v.iter().sum::<f64>() / n as f64;
+    if n == 1 {
+        return (mean, None);
+    }
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    let t = T975[(n - 2).min(T975.len() - 1)];
+    (mean, Some(t * (var / n as f64).sqrt()))
+}
+
+/// "m ± h" (or "m" for one seed).
+pub fn fmt_pm(v: &[f64]) -> String {
+    match seed_interval(v) {
+        (m, _) if m.is_nan() => "—".into(),
+        (m, Some(h)) => format!("{m:.1} ± {h:.1}"),
+        (m, None) => format!("{m:.1}"),
+    }
+}
+
+/// One point of a training curve: env steps, km driven, value.
+pub type CurvePoint = (f64, f64, f64);
+
+/// A column of `metrics.csv` as (env steps, km, value) points.
+pub fn curve(rows: &[Vec<Option<f64>>], column: &str) -> Vec<CurvePoint> {
+    let at = |n: &str| crate::rundir::METRICS_COLUMNS.iter().position(|c| *c == n);
+    let (Some(s), Some(k), Some(c)) = (at("env_steps"), at("km"), at(column)) else { return Vec::new() };
+    rows.iter()
+        .filter_map(|r| {
+            Some((r.get(s).copied().flatten()?, r.get(k).copied().flatten()?, r.get(c).copied().flatten()?))
+        })
+        .collect()
+}
+
+/// Trailing means of `window` points (fewer at the start).
+pub fn trailing_mean(pts: &[CurvePoint], window: usize) -> Vec<CurvePoint> {
+    let w = window.max(1);
+    (0..pts.len())
+        .map(|i| {
+            let lo = (i + 1).saturating_sub(w);
+            let m = pts[lo..=i].iter().map(|p| p.2).sum::<f64>() / (i + 1 - lo) as f64;
+            (pts[i].0, pts[i].1, m)
+        })
+        .collect()
+}
+
+/// The mean of the last `frac` of a curve's values (at least one point).
+pub fn final_value(pts: &[CurvePoint], frac: f64) -> Option<f64> {
+    if pts.is_empty() {
+        return None;
+    }
+    let n = ((pts.len() as f64 * frac).ceil() as usize).clamp(1, pts.len());
+    Some(pts[pts.len() - n..].iter().map(|p| p.2).sum::<f64>() / n as f64)
+}
+
+/// The env steps and km at which the trailing mean (over `window` points) of a curve first
+/// falls to `target` or below, after the first `window` points (so that one lucky early point
+/// does not count).
+pub fn steps_to_reach(pts: &[CurvePoint], target: f64, window: usize) -> Option<(f64, f64)> {
+    trailing_mean(pts, window).into_iter().skip(window.saturating_sub(1)).find(|p| p.2 <= target).map(|p| (p.0, p.1))
+}
+
+/// Points of the grid's rate curves: the training at-fault collision, collision and off-road
+/// rates, and the learning-curve columns drawn in Fig. 3.
+pub const TARGET_COLUMN: &str = "collision_at_fault";
+pub const TARGET_WINDOW: usize = 10;
+pub const FINAL_FRACTION: f64 = 0.1;
+
+/// What one finished cell holds: its bench report and its training curve.
+#[derive(Debug)]
+pub struct CellResult {
+    pub cell: Cell,
+    pub bench: Value,
+    pub metrics: Vec<Vec<Option<f64>>>,
+}
+
+fn stage_value(bench: &Value, stage: &str, key: &str) -> Option<f64> {
+    bench.get(stage)?.get("report")?.get(key)?.as_f64()
+}
+
+/// `summary.md` of the finished cells (`order` lists the configs in the grid's order).
+pub fn summary(results: &[CellResult], order: &[String], env_steps: u64, baseline: &str) -> String {
+    let mut by: BTreeMap<&str, Vec<&CellResult>> = BTreeMap::new();
+    for r in results {
+        by.entry(r.cell.config.as_str()).or_default().push(r);
+    }
+    let mut s = format!(
+        "# Ablation grid\n\nEvery cell: {env_steps} env steps, then `coordinator bench` on its final policy (stage 1: held-out \
+         generated scenes, greedy, one episode each; stage 2: the same scenes with the frozen hard perturbations of the \
+         stage-2 set). Each entry is the mean over seeds ± the half-width of a 95% t-interval over seeds (a bare number: \
+         one seed).\n\n"
+    );
+    let hashes: Vec<&str> = results.iter().filter_map(|r| r.bench.get("stage2_hash")?.as_str()).collect();
+    if let Some(h) = hashes.first() {
+        let same = hashes.iter().all(|x| x == h);
+        s.push_str(&format!("Stage-2 set: {h}{}.\n\n", if same { "" } else { " (NOT the same in every cell)" }));
+    }
+    s.push_str("| config | seeds | S1 NC | S1 DAC | S1 TTC | S1 EP | S2 NC | S2 DAC | S2 TTC | S2 EP | S1 goal | S2 goal | S1 at-fault coll. | S2 at-fault coll. |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let col = |rs: &[&CellResult], stage: &str, key: &str| -> Vec<f64> {
+        rs.iter().filter_map(|r| stage_value(&r.bench, stage, key)).collect()
+    };
+    for name in order {
+        let Some(rs) = by.get(name.as_str()) else { continue };
+        let mut line = format!("| {name} | {} |", rs.len());
+        for (stage, key) in [
+            ("stage1", "nc"),
+            ("stage1", "dac"),
+            ("stage1", "ttc"),
+            ("stage1", "ep"),
+            ("stage2", "nc"),
+            ("stage2", "dac"),
+            ("stage2", "ttc"),
+            ("stage2", "ep"),
+            ("stage1", "goal"),
+            ("stage2", "goal"),
+            ("stage1", "collision_at_fault"),
+            ("stage2", "collision_at_fault"),
+        ] {
+            line.push_str(&format!(" {} |", fmt_pm(&col(rs, stage, key))));
+        }
+        s.push_str(&line);
+        s.push('\n');
+    }
+    // Steps and km to reach the baseline's final training at-fault collision rate.
+    let finals: Vec<f64> = by
+        .get(baseline)
+        .map(|rs| rs.iter().filter_map(|r| final_value(&curve(&r.metrics, TARGET_COLUMN), FINAL_FRACTION)).collect())
+        .unwrap_or_default();
+    if let (m, _) = seed_interval(&finals)
+        && !m.is_nan()
+    {
+        s.push_str(&format!(
+            "\n## Interactions to reach {baseline}'s final at-fault collision rate\n\nTarget: {:.2}% of training \
+             episodes, the mean over {baseline}'s seeds of its training at-fault collision rate over the last {:.0}% of \
+             its policy versions. A seed reaches it at the first version whose trailing mean over {TARGET_WINDOW} \
+             versions is at or below it (training episodes, stage-1 scenes and, for the perturbing methods, their \
+             perturbed scenes).\n\n| config | reached (seeds) | env steps (mean of those reached) | km |\n|---|---|---|---|\n",
+            100.0 * m,
+            100.0 * FINAL_FRACTION
+        ));
+        for name in order {
+            let Some(rs) = by.get(name.as_str()) else { continue };
+            let hits: Vec<(f64, f64)> =
+                rs.iter().filter_map(|r| steps_to_reach(&curve(&r.metrics, TARGET_COLUMN), m, TARGET_WINDOW)).collect();
+            let (steps, km) = if hits.is_empty() {
+                ("not reached".to_string(), "—".to_string())
+            } else {
+                let n = hits.len() as f64;
+                (
+                    format!("{:.2}M", hits.iter().map(|h| h.0).sum::<f64>() / n / 1e6),
+                    format!("{:.0}", hits.iter().map(|h| h.1).sum::<f64>() / n),
+                )
+            };
+            s.push_str(&format!("| {name} | {}/{} | {steps} | {km} |\n", hits.len(), rs.len()));
+        }
+    }
+    // The ordering found, by stage-2 NC.
+    let mut nc2: Vec<(String, f64, Option<f64>)> = order
+        .iter()
+        .filter_map(|n| {
+            let rs = by.get(n.as_str())?;
+            let (m, h) = seed_interval(&col(rs, "stage2", "nc"));
+            (!m.is_nan()).then(|| (n.clone(), m, h))
+        })
+        .collect();
+    nc2.sort_by(|a, b| b.1.total_cmp(&a.1));
+    if !nc2.is_empty() {
+        let overlap = nc2.windows(2).any(|w| match (w[0].2, w[1].2) {
+            (Some(a), Some(b)) => w[0].1 - a <= w[1].1 + b,
+            _ => true,
+        });
+        let order_txt: Vec<String> = nc2.iter().map(|(n, m, _)| format!("{n} ({m:.1})")).collect();
+        s.push_str(&format!(
+            "\n**Ordering found, by stage-2 NC:** {}{}.\n",
+            order_txt.join(" > "),
+            if overlap {
+                "; the intervals of neighbours overlap (or one seed only), so this order is not established"
+            } else {
+                "; no two neighbours' intervals overlap"
+            }
+        ));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seed_interval_by_hand() {
+        // [1, 2, 3]: mean 2, s = 1, t(0.975, 2) = 4.303: half-width 4.303 / √3 = 2.4843.
+        let (m, h) = seed_interval(&[1.0, 2.0, 3.0]);
+        assert_eq!(m, 2.0);
+        assert!((h.unwrap() - 2.4843).abs() < 1e-4);
+        assert_eq!(seed_interval(&[5.0]), (5.0, None));
+        assert_eq!(fmt_pm(&[1.0, 2.0, 3.0]), "2.0 ± 2.5");
+        assert_eq!(fmt_pm(&[]), "—");
+    }
+
+    #[test]
+    fn steps_to_reach_by_hand() {
+        // Rates 0.5, 0.4, 0.3, 0.2, 0.1 at 1..5 M steps (km = 10 × M). Trailing means over 2:
+        // 0.5, 0.45, 0.35, 0.25, 0.15. Target 0.25: first at the 4th point (the first point is
+        // skipped as too early, and its mean is 0.5 anyway).
+        let pts: Vec<CurvePoint> = [0.5, 0.4, 0.3, 0.2, 0.1]
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| ((i + 1) as f64 * 1e6, (i + 1) as f64 * 10.0, v))
+            .collect();
+        assert_eq!(steps_to_reach(&pts, 0.25, 2), Some((4e6, 40.0)));
+        assert_eq!(steps_to_reach(&pts, 0.05, 2), None);
+        // A single early point at the target does not count: it is within the first window.
+        let early: Vec<CurvePoint> = vec![(1.0, 1.0, 0.0), (2.0, 2.0, 0.9), (3.0, 3.0, 0.9)];
+        assert_eq!(steps_to_reach(&early, 0.1, 2), None);
+        // The final value: the mean of the last 40% (2 of 5 points) = 0.15.
+        assert!((final_value(&pts, 0.4).unwrap() - 0.15).abs() < 1e-12);
+    }
+
+    #[test]
+    fn cells_are_seed_major_and_named_by_stem() {
+        let dir = std::env::temp_dir().join(format!("tpsp-exp-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (a, b) = (dir.join("a.toml"), dir.join("b.toml"));
+        std::fs::write(&a, "").unwrap();
+        std::fs::write(&b, "").unwrap();
+        let got = cells(&format!("{},{}", a.display(), b.display()), 2).unwrap();
+        let names: Vec<_> = got.iter().map(|c| (c.config.as_str(), c.seed)).collect();
+        assert_eq!(names, [("a", 1), ("b", 1), ("a", 2), ("b", 2)]);
+        assert!(got[0].dir(Path::new("out")).ends_with("cells/a-s1"));
+        assert!(cells("no_such_config_here", 1).is_err());
+        assert!(cells(&a.display().to_string(), 0).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
