@@ -346,6 +346,7 @@ pub fn z_of(objects: &[u32], u: &[f64], zmax: &ZMax) -> Perturbation {
 /// to move (it overlapped an object or a road edge) is infeasible and never kept. The result
 /// is each scene's highest-ξ feasible z, with ξ of the original scene beside it (or no entry,
 /// when no feasible z was found). Deterministic given the seed and the policy.
+#[allow(clippy::too_many_arguments)]
 pub fn search(
     policy: &Policy,
     scenes: &[(String, Arc<Scene>)],

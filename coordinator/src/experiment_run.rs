@@ -153,14 +153,17 @@ fn write_outputs(cells: &[experiment::Cell], order: &[String], out: &Path, budge
     fig3(&rs, order, &out.join("fig3.png"))
 }
 
+/// (x, y) points of a drawn line, or (lo, hi) of its band.
+type Line = Vec<(f64, f64)>;
+
 /// Mean and min..max over seeds of each seed's smoothed curve, on a common km grid.
-fn banded(curves: &[Vec<CurvePoint>], scale: f64) -> Option<(Vec<(f64, f64)>, Vec<(f64, f64)>)> {
+fn banded(curves: &[Vec<CurvePoint>], scale: f64) -> Option<(Line, Line)> {
     let smooth: Vec<Vec<CurvePoint>> = curves.iter().filter(|c| !c.is_empty()).map(|c| trailing_mean(c, 10)).collect();
     if smooth.is_empty() {
         return None;
     }
     let km_max = smooth.iter().map(|c| c.last().map_or(0.0, |p| p.1)).fold(f64::INFINITY, f64::min);
-    if !(km_max > 0.0) {
+    if km_max.is_nan() || km_max <= 0.0 {
         return None;
     }
     let at = |c: &[CurvePoint], km: f64| -> f64 {

@@ -168,7 +168,7 @@ const PALETTE: [(u8, u8, u8); 6] =
 
 /// Round tick positions covering [lo, hi]: about `n` steps of 1, 2 or 5 × 10^k.
 pub fn ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
-    if !(hi > lo) || !lo.is_finite() || !hi.is_finite() {
+    if !lo.is_finite() || !hi.is_finite() || hi <= lo {
         return vec![lo];
     }
     let raw = (hi - lo) / n.max(1) as f64;
@@ -218,6 +218,7 @@ pub fn overlay(panels: &[Panel], file: &Path) -> anyhow::Result<()> {
         let sy = |y: f64| ph - mb - ((y - y0) / (y1 - y0)) as f32 * (ph - mt - mb);
         // Grid and ticks.
         for (is_x, ts) in [(true, ticks(x0, x1, 5)), (false, ticks(y0, y1, 5))] {
+            let step = if ts.len() >= 2 { ts[1] - ts[0] } else { 1.0 };
             for t in ts {
                 let mut pb = PathBuilder::new();
                 if is_x {
@@ -238,7 +239,7 @@ pub fn overlay(panels: &[Panel], file: &Path) -> anyhow::Result<()> {
                     );
                 }
                 paint.set_color_rgba8(60, 60, 60, 255);
-                let label = fmt_num(t);
+                let label = fmt_tick(t, step);
                 if is_x {
                     draw_text(&mut pm, &paint, sx(t) - 0.5 * text_width(&label), ph - mb + 8.0, &label);
                 } else {
@@ -349,6 +350,16 @@ pub fn overlay_runs(run_dirs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     overlay(&panels, out)
 }
 
+/// A tick label with as many decimals as the tick step needs (large values as k or M).
+pub fn fmt_tick(v: f64, step: f64) -> String {
+    if v.abs() >= 1e4 || step >= 1e4 {
+        return fmt_num(v);
+    }
+    let decimals = if step >= 1.0 { 0 } else { (-step.log10().floor()) as usize }.min(4);
+    let s = format!("{v:.decimals$}");
+    if s.starts_with('-') && s[1..].chars().all(|c| c == '0' || c == '.') { s[1..].to_string() } else { s }
+}
+
 /// A compact label for an axis end: 3.04M, 41k, 123, 0.192, -36.2.
 fn fmt_num(v: f64) -> String {
     let a = v.abs();
@@ -456,6 +467,15 @@ mod tests {
         let got: Vec<String> = [3_039_232.0, 40_960.0, 123.4, 12.34, -36.1955, 0.19147].map(fmt_num).to_vec();
         assert_eq!(got, ["3.04M", "41k", "123", "12.3", "-36.2", "0.191"]);
         assert_eq!(text_width("0.191"), 5.0 * 6.0 * PX);
+    }
+
+    #[test]
+    fn tick_labels_carry_the_decimals_of_their_step() {
+        assert_eq!(fmt_tick(5.0, 5.0), "5");
+        assert_eq!(fmt_tick(-0.2, 0.2), "-0.2");
+        assert_eq!(fmt_tick(0.25, 0.05), "0.25");
+        assert_eq!(fmt_tick(-0.0, 0.1), "0.0");
+        assert_eq!(fmt_tick(20000.0, 5000.0), "20k");
     }
 
     #[test]
