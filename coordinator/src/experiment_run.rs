@@ -25,6 +25,7 @@ pub fn experiment(
     out: &Path,
     baseline: &str,
     sets: &[String],
+    report_only: bool,
 ) -> Result<()> {
     let cells = experiment::cells(configs, seeds)?;
     // One budget for all.
@@ -58,6 +59,15 @@ pub fn experiment(
     let me = std::env::current_exe().context("locating the coordinator binary")?;
     let n = cells.len();
     let done_before = cells.iter().filter(|c| c.dir(out).join("bench.json").is_file()).count();
+    if report_only {
+        write_outputs(&cells, &order, out, budget, baseline)?;
+        println!(
+            "experiment: {done_before} of {n} cells finished; summary in {}, Fig. 3 in {}",
+            out.join("summary.md").display(),
+            out.join("fig3.png").display()
+        );
+        return Ok(());
+    }
     println!(
         "experiment: {} configs × {seeds} seeds = {n} cells at {budget} env steps each, into {} ({done_before} finished already)",
         order.len(),

@@ -155,6 +155,9 @@ enum Cmd {
         /// Override one key in every cell (repeatable).
         #[arg(long = "set")]
         sets: Vec<String>,
+        /// Train nothing: rewrite summary.md and fig3.png from the finished cells.
+        #[arg(long)]
+        report_only: bool,
     },
     /// Show a running coordinator's stats.
     Stats {
@@ -242,8 +245,8 @@ fn run() -> Result<()> {
             let out = out.unwrap_or_else(|| policy.parent().map(Path::to_path_buf).unwrap_or_default());
             run_bench(&policy, &cfg, &stage2, &scenes, &out)
         }
-        Cmd::Experiment { configs, seeds, env_steps, out, baseline, sets } => {
-            experiment_run::experiment(&configs, seeds, env_steps, &out, &baseline, &sets)
+        Cmd::Experiment { configs, seeds, env_steps, out, baseline, sets, report_only } => {
+            experiment_run::experiment(&configs, seeds, env_steps, &out, &baseline, &sets, report_only)
         }
     }
 }
