@@ -12,12 +12,12 @@
 //! means with 95% bootstrap intervals over scenes (one greedy episode per scene), and the same
 //! per family.
 
-use crate::eval::{EvalEpisode, EvalReport, rollouts};
+use crate::eval::{EvalEpisode, EvalIntervals, EvalReport, rollouts};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use tpsp_policy::Policy;
-use tpsp_sim::metrics::interval::{Interval, interval};
+use tpsp_sim::metrics::interval::Interval;
 use tpsp_sim::perturb::{EgoPerturbation, EpisodeInit, ObjectPerturbation, Perturbation, ZMax, apply};
 use tpsp_sim::rng::Rng;
 use tpsp_sim::scene::{EPISODE_END_STEP, EPISODE_START_STEP, ObjectLogs, Scene};
@@ -128,14 +128,8 @@ pub fn parse_stage2(path: &str, text: &str, zmax: &ZMax) -> Result<Vec<(Stage2En
 pub struct FamilyRow {
     pub family: String,
     pub scenes: usize,
-    pub nc: Interval,
-    pub dac: Interval,
-    pub ttc: Interval,
-    pub ep: Interval,
-    pub goal: Interval,
-    pub collision: Interval,
-    pub collision_at_fault: Interval,
-    pub off_road: Interval,
+    #[serde(flatten)]
+    pub metrics: EvalIntervals,
 }
 
 /// The family of a scene id (`gen/FAMILY/SEED` → FAMILY; a file id → `real`).
@@ -150,22 +144,7 @@ pub fn family_rows(episodes: &[EvalEpisode]) -> Vec<FamilyRow> {
         by.entry(family_of(&e.scene_id)).or_default().push(e);
     }
     by.into_iter()
-        .map(|(family, es)| {
-            let ci =
-                |f: &dyn Fn(&EvalEpisode) -> f64| interval(&es.iter().map(|e| f(e)).collect::<Vec<_>>()).scaled(100.0);
-            FamilyRow {
-                family: family.to_string(),
-                scenes: es.len(),
-                nc: ci(&|e| e.nc as f64),
-                dac: ci(&|e| e.dac as f64),
-                ttc: ci(&|e| e.ttc as f64),
-                ep: ci(&|e| e.ep as f64),
-                goal: ci(&|e| e.goal as u8 as f64),
-                collision: ci(&|e| e.collided as u8 as f64),
-                collision_at_fault: ci(&|e| e.at_fault as u8 as f64),
-                off_road: ci(&|e| e.off_road as u8 as f64),
-            }
-        })
+        .map(|(family, es)| FamilyRow { family: family.to_string(), scenes: es.len(), metrics: EvalIntervals::of(&es) })
         .collect()
 }
 
@@ -238,14 +217,14 @@ impl BenchReport {
                     "| {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
                     f.family,
                     f.scenes,
-                    f.nc.mean,
-                    f.dac.mean,
-                    f.ttc.mean,
-                    f.ep.mean,
-                    f.goal.mean,
-                    f.collision.mean,
-                    f.collision_at_fault.mean,
-                    f.off_road.mean
+                    f.metrics.nc.mean,
+                    f.metrics.dac.mean,
+                    f.metrics.ttc.mean,
+                    f.metrics.ep.mean,
+                    f.metrics.goal.mean,
+                    f.metrics.collision.mean,
+                    f.metrics.collision_at_fault.mean,
+                    f.metrics.off_road.mean
                 ));
             }
         }
@@ -545,7 +524,7 @@ mod tests {
             ep("gen/merge/2", false),
             ep("file:x", true),
         ]);
-        let names: Vec<_> = rows.iter().map(|r| (r.family.as_str(), r.scenes, r.goal.mean)).collect();
+        let names: Vec<_> = rows.iter().map(|r| (r.family.as_str(), r.scenes, r.metrics.goal.mean)).collect();
         assert_eq!(names, [("cut_in", 1, 0.0), ("merge", 2, 50.0), ("real", 1, 100.0)]);
     }
 }

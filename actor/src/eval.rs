@@ -79,6 +79,25 @@ pub struct EvalIntervals {
     pub off_road: Interval,
 }
 
+impl EvalIntervals {
+    /// The headline metrics' means and 95% bootstrap intervals over `episodes`, in percent.
+    pub fn of(episodes: &[&EvalEpisode]) -> EvalIntervals {
+        let ci = |f: &dyn Fn(&EvalEpisode) -> f64| {
+            interval(&episodes.iter().map(|e| f(e)).collect::<Vec<_>>()).scaled(100.0)
+        };
+        EvalIntervals {
+            nc: ci(&|e| e.nc as f64),
+            dac: ci(&|e| e.dac as f64),
+            ttc: ci(&|e| e.ttc as f64),
+            ep: ci(&|e| e.ep as f64),
+            goal: ci(&|e| e.goal as u8 as f64),
+            collision: ci(&|e| e.collided as u8 as f64),
+            collision_at_fault: ci(&|e| e.at_fault as u8 as f64),
+            off_road: ci(&|e| e.off_road as u8 as f64),
+        }
+    }
+}
+
 impl EvalReport {
     /// A small fixed-width table.
     pub fn table(&self) -> String {
@@ -258,18 +277,8 @@ pub fn evaluate_starts(
 pub fn report(policy_version: u64, spec: &str, sample: Option<u64>, out: Vec<EvalEpisode>) -> EvalReport {
     let n = out.len() as f64;
     let pct = |f: &dyn Fn(&EvalEpisode) -> f64| 100.0 * out.iter().map(f).sum::<f64>() / n;
-    let ci = |f: &dyn Fn(&EvalEpisode) -> f64| interval(&out.iter().map(f).collect::<Vec<_>>()).scaled(100.0);
     let rear = |e: &EvalEpisode| e.collision_kind.is_some_and(CollisionKind::is_rear_end) as u8 as f64;
-    let intervals = EvalIntervals {
-        nc: ci(&|e| e.nc as f64),
-        dac: ci(&|e| e.dac as f64),
-        ttc: ci(&|e| e.ttc as f64),
-        ep: ci(&|e| e.ep as f64),
-        goal: ci(&|e| e.goal as u8 as f64),
-        collision: ci(&|e| e.collided as u8 as f64),
-        collision_at_fault: ci(&|e| e.at_fault as u8 as f64),
-        off_road: ci(&|e| e.off_road as u8 as f64),
-    };
+    let intervals = EvalIntervals::of(&out.iter().collect::<Vec<_>>());
     let i = &intervals;
     EvalReport {
         policy_version,

@@ -78,14 +78,8 @@ enum Cmd {
         /// Write bench.json and bench.md into this folder.
         #[arg(long)]
         out: Option<std::path::PathBuf>,
-        #[arg(long, default_value = "default")]
-        obs: String,
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        #[arg(long, default_value = "reactive")]
-        traffic: String,
-        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-        offroad_ends_episode: bool,
+        #[command(flatten)]
+        sim: BenchSim,
     },
     /// Find the stage-2 set: a per-scene cross-entropy search for the z that maximises the
     /// reference policy's threat ξ (see `tpsp_actor::bench::search`). Deterministic given
@@ -106,15 +100,25 @@ enum Cmd {
         elites: usize,
         #[arg(long)]
         out: std::path::PathBuf,
-        #[arg(long, default_value = "default")]
-        obs: String,
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        #[arg(long, default_value = "reactive")]
-        traffic: String,
-        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-        offroad_ends_episode: bool,
+        #[command(flatten)]
+        sim: BenchSim,
     },
+}
+
+/// How `bench` and `stage2-search` simulate (the method configs' settings by default).
+#[derive(clap::Args, Debug)]
+struct BenchSim {
+    /// Observation preset the policy was trained with: default | gpudrive.
+    #[arg(long, default_value = "default")]
+    obs: String,
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Background traffic: log | reactive.
+    #[arg(long, default_value = "reactive")]
+    traffic: String,
+    /// End the ego's episode when it goes off-road.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    offroad_ends_episode: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -137,24 +141,10 @@ fn main() -> std::process::ExitCode {
             let sim = (traffic.as_str(), offroad_ends_episode);
             eval(&policy, &scenes, episodes, out.as_deref(), &obs, threads, sample, sim, all_egos)
         }
-        Cmd::Bench { policy, stage2, scenes, out, obs, threads, traffic, offroad_ends_episode } => {
-            bench(&policy, &stage2, &scenes, out.as_deref(), &obs, threads, (&traffic, offroad_ends_episode))
-        }
-        Cmd::Stage2Search {
-            policy,
-            scenes,
-            seed,
-            population,
-            iterations,
-            elites,
-            out,
-            obs,
-            threads,
-            traffic,
-            offroad_ends_episode,
-        } => {
+        Cmd::Bench { policy, stage2, scenes, out, sim } => bench(&policy, &stage2, &scenes, out.as_deref(), &sim),
+        Cmd::Stage2Search { policy, scenes, seed, population, iterations, elites, out, sim } => {
             let cfg = tpsp_actor::bench::SearchConfig { population, iterations, elites, seed, ..Default::default() };
-            stage2_search(&policy, &scenes, cfg, &out, &obs, threads, (&traffic, offroad_ends_episode))
+            stage2_search(&policy, &scenes, cfg, &out, &sim)
         }
     };
     match result {
@@ -179,17 +169,9 @@ fn eval(
     (traffic, offroad_ends_episode): (&str, bool),
     all_egos: bool,
 ) -> Result<()> {
-    let traffic =
-        tpsp_sim::Traffic::parse(traffic).with_context(|| format!("unknown --traffic {traffic:?} (log | reactive)"))?;
-    let layout =
-        tpsp_sim::ObsLayout::preset(obs).with_context(|| format!("unknown --obs {obs:?} (default | gpudrive)"))?;
-    let bytes = std::fs::read(policy).with_context(|| format!("reading {}", policy.display()))?;
-    let (p, meta) = Policy::from_snapshot(&bytes, &layout, &Device::Cpu)
-        .with_context(|| format!("loading {}", policy.display()))?;
+    let (p, version, sim) = load_policy(policy, obs, (traffic, offroad_ends_episode))?;
     let source = SceneSource::parse(scenes)?;
-    let sim = tpsp_sim::SimConfig { obs: layout, traffic, offroad_ends_episode, ..Default::default() };
-    let report =
-        tpsp_actor::eval::evaluate(&p, meta.policy_version, &source, scenes, episodes, sim, threads, sample, all_egos)?;
+    let report = tpsp_actor::eval::evaluate(&p, version, &source, scenes, episodes, sim, threads, sample, all_egos)?;
     print!("{}", report.table());
     if let Some(path) = out {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
@@ -555,12 +537,11 @@ fn bench(
     stage2: &std::path::Path,
     scenes: &str,
     out: Option<&std::path::Path>,
-    obs: &str,
-    threads: usize,
-    sim: (&str, bool),
+    args: &BenchSim,
 ) -> Result<()> {
     use tpsp_actor::bench;
-    let (p, version, sim) = load_policy(policy, obs, sim)?;
+    let threads = args.threads;
+    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
     let bytes = std::fs::read(stage2).with_context(|| format!("reading the stage-2 set {}", stage2.display()))?;
     let hash = bench::content_hash(&bytes);
     let text = String::from_utf8(bytes).with_context(|| format!("{}: not UTF-8", stage2.display()))?;
@@ -626,12 +607,11 @@ fn stage2_search(
     scenes: &str,
     cfg: tpsp_actor::bench::SearchConfig,
     out: &std::path::Path,
-    obs: &str,
-    threads: usize,
-    sim: (&str, bool),
+    args: &BenchSim,
 ) -> Result<()> {
     use tpsp_actor::bench;
-    let (p, version, sim) = load_policy(policy, obs, sim)?;
+    let threads = args.threads;
+    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
     let source = SceneSource::parse(scenes)?;
     let list: Vec<(String, std::sync::Arc<tpsp_sim::scene::Scene>)> =
         (0..source.len()).map(|i| Ok((source.id(i)?, source.get(i)?))).collect::<Result<_>>()?;
