@@ -25,11 +25,7 @@ use tpsp_sim::source::SceneSource;
 use tpsp_sim::threat::ThreatConfig;
 use tpsp_sim::{SimConfig, perturb::MAX_SELECTED};
 
-/// Where the committed stage-2 set lives, relative to the repository root.
-pub const STAGE2_FILE: &str = "bench/two_stage/stage2.jsonl";
-/// The held-out generated scenes of both stages: the 500 scenes (100 seeds × 5 families) that
-/// every run's end-of-run evaluation takes first from its `eval_scenes`.
-pub const STAGE_SCENES: &str = "gen:*@100000..100100";
+pub use tpsp_sim::source::{STAGE_SCENES, STAGE2_FILE};
 
 /// One line of the stage-2 file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -9,7 +9,8 @@ use tpsp_coordinator::experiment::{self, CellResult, CurvePoint, curve, trailing
 use tpsp_coordinator::plot::{Panel, Series, overlay};
 use tpsp_proto::config::RunConfig;
 
-fn load_config(path: &Path, sets: &[String]) -> Result<RunConfig> {
+/// A config file layered over the built-in defaults, with `--set` overrides.
+pub fn load_config(path: &Path, sets: &[String]) -> Result<RunConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     Ok(RunConfig::from_layers(&[&text], sets)?)
 }
@@ -119,13 +120,7 @@ pub fn experiment(
         }
         let cfg = load_config(&cell.path, sets)?;
         println!("{tag}: benchmarking v{} ({:.0} s of training)", latest.trim(), t0.elapsed().as_secs_f64());
-        crate::run_bench(
-            &kept,
-            &cfg,
-            Path::new(crate::tpsp_actor_paths::STAGE2_FILE),
-            crate::tpsp_actor_paths::STAGE_SCENES,
-            &dir,
-        )?;
+        crate::run_bench(&kept, &cfg, Path::new(tpsp_sim::source::STAGE2_FILE), tpsp_sim::source::STAGE_SCENES, &dir)?;
         let secs = t0.elapsed().as_secs_f64();
         std::fs::write(dir.join("cell.json"), format!("{{\"seconds\": {secs:.1}, \"env_steps\": {budget}}}\n"))?;
         spent.push(secs);

@@ -16,16 +16,10 @@ use tpsp_proto::config::RunConfig;
 use tpsp_proto::v1;
 use tpsp_sim::source::SceneSource;
 
-/// The embedded default run: full TPSP on generated scenes with the single_host preset.
 mod experiment_run;
 mod ladder_run;
 
-/// Paths the benchmark shares with `actor bench`.
-mod tpsp_actor_paths {
-    pub const STAGE2_FILE: &str = "bench/two_stage/stage2.jsonl";
-    pub const STAGE_SCENES: &str = "gen:*@100000..100100";
-}
-
+/// The embedded default run: full TPSP on generated scenes with the single_host preset.
 const DEFAULT_CONFIG: &str = include_str!("../../configs/tpsp.toml");
 
 #[derive(Parser, Debug)]
@@ -127,9 +121,9 @@ enum Cmd {
         /// (default: the embedded configs/tpsp.toml, the same for every method config).
         #[arg(long)]
         config: Option<PathBuf>,
-        #[arg(long, default_value = tpsp_actor_paths::STAGE2_FILE)]
+        #[arg(long, default_value = tpsp_sim::source::STAGE2_FILE)]
         stage2: PathBuf,
-        #[arg(long, default_value = tpsp_actor_paths::STAGE_SCENES)]
+        #[arg(long, default_value = tpsp_sim::source::STAGE_SCENES)]
         scenes: String,
         /// Write bench.json and bench.md here (default: next to the policy).
         #[arg(long)]
@@ -236,10 +230,7 @@ fn run() -> Result<()> {
         }
         Cmd::Bench { policy, config, stage2, scenes, out } => {
             let cfg = match &config {
-                Some(p) => {
-                    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-                    RunConfig::from_layers(&[&text], &[])?
-                }
+                Some(p) => experiment_run::load_config(p, &[])?,
                 None => RunConfig::from_layers(&[DEFAULT_CONFIG], &[])?,
             };
             let out = out.unwrap_or_else(|| policy.parent().map(Path::to_path_buf).unwrap_or_default());

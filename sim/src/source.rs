@@ -92,6 +92,12 @@ pub fn real_scene_dir() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("../shared/data/gpudrive_examples"))
 }
 
+/// The committed stage-2 set of the two-stage benchmark, relative to the repository root.
+pub const STAGE2_FILE: &str = "bench/two_stage/stage2.jsonl";
+/// The held-out generated scenes of both benchmark stages: the 500 scenes (100 seeds × 5
+/// families) that every run's end-of-run evaluation takes first from its `eval_scenes`.
+pub const STAGE_SCENES: &str = "gen:*@100000..100100";
+
 /// The `.json` scene files directly in [`real_scene_dir`], sorted; empty where it is absent.
 pub fn real_scene_files() -> Vec<PathBuf> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(real_scene_dir())
