@@ -7,3 +7,4 @@ pub mod bench;
 pub mod collect;
 pub mod eval;
 pub mod perturb;
+pub mod render;

@@ -103,6 +103,26 @@ enum Cmd {
         #[command(flatten)]
         sim: BenchSim,
     },
+    /// Render a scene as drawn and perturbed by z side by side, each with the policy's greedy
+    /// rollout, the perturbed objects outlined, ξ and Δξ in the caption (the paper's Fig. 2).
+    Render {
+        #[arg(long)]
+        policy: std::path::PathBuf,
+        /// A generated scene id (gen/<family>/<seed>) or a scene file.
+        #[arg(long)]
+        scene: String,
+        /// The perturbation z as JSON ({"objects": [{"obj", "dv", "dt_s"}], "ego": {…}}),
+        /// within the default z_max.
+        #[arg(long)]
+        z: std::path::PathBuf,
+        /// An extra caption line.
+        #[arg(long)]
+        note: Option<String>,
+        #[arg(long)]
+        out: std::path::PathBuf,
+        #[command(flatten)]
+        sim: BenchSim,
+    },
 }
 
 /// How `bench` and `stage2-search` simulate (the method configs' settings by default).
@@ -146,6 +166,7 @@ fn main() -> std::process::ExitCode {
             let cfg = tpsp_actor::bench::SearchConfig { population, iterations, elites, seed, ..Default::default() };
             stage2_search(&policy, &scenes, cfg, &out, &sim)
         }
+        Cmd::Render { policy, scene, z, note, out, sim } => render(&policy, &scene, &z, note.as_deref(), &out, &sim),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -644,5 +665,39 @@ fn stage2_search(
         gain.iter().sum::<f32>() / gain.len().max(1) as f32,
         bench::content_hash(text.as_bytes())
     );
+    Ok(())
+}
+
+/// A scene by its id (`gen/<family>/<seed>`) or file path.
+fn scene_by_id(id: &str) -> Result<std::sync::Arc<tpsp_sim::scene::Scene>> {
+    let spec = match id.strip_prefix("gen/").and_then(|r| r.split_once('/')) {
+        Some((family, seed)) => {
+            let seed: u64 = seed.parse().with_context(|| format!("scene {id:?}: bad seed {seed:?}"))?;
+            format!("gen:{family}@{seed}..{}", seed + 1)
+        }
+        None => format!("dir:{id}"),
+    };
+    let src = SceneSource::parse(&spec).with_context(|| format!("scene {id:?}"))?;
+    Ok(src.get(0)?)
+}
+
+fn render(
+    policy: &std::path::Path,
+    scene: &str,
+    z: &std::path::Path,
+    note: Option<&str>,
+    out: &std::path::Path,
+    args: &BenchSim,
+) -> Result<()> {
+    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
+    let text = std::fs::read_to_string(z).with_context(|| format!("reading {}", z.display()))?;
+    let zz: Perturbation =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a valid perturbation", z.display()))?;
+    let zmax = tpsp_sim::ZMax::default();
+    anyhow::ensure!(zz.within(&zmax), "{}: z exceeds z_max {zmax:?}; nothing is clipped", z.display());
+    let scene = scene_by_id(scene)?;
+    let threat = tpsp_sim::threat::ThreatConfig { accountable_only: true, ..Default::default() };
+    let s = tpsp_actor::render::render_pair(&p, version, &scene, &zz, sim, threat, note, out)?;
+    println!("{}", serde_json::to_string(&s)?);
     Ok(())
 }

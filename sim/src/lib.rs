@@ -22,6 +22,7 @@ pub mod rollout;
 pub mod scene;
 pub mod source;
 pub mod testkit;
+pub mod text;
 pub mod threat;
 pub mod vec_env;
 pub mod world;

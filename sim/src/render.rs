@@ -37,6 +37,11 @@ const VEHICLE: Rgb = [60, 130, 255];
 const PEDESTRIAN: Rgb = [255, 150, 40];
 const CYCLIST: Rgb = [60, 205, 90];
 const EGO: Rgb = [255, 40, 120];
+/// Outline of highlighted boxes.
+pub const HIGHLIGHT: Rgb = [255, 235, 60];
+const CAPTION: Rgb = [235, 235, 235];
+/// Height of one caption line, in pixels.
+const CAPTION_LINE_PX: u32 = 22;
 const BOX_FILL_ALPHA: u8 = 150;
 const TRACE_ALPHA: u8 = 170;
 
@@ -46,6 +51,8 @@ pub struct BoxMark {
     pub obb: Obb,
     pub kind: ObjectType,
     pub is_ego: bool,
+    /// Drawn with a wide [`HIGHLIGHT`] outline (e.g. the objects a perturbation selects).
+    pub highlight: bool,
 }
 
 /// A drawn path (e.g. the ego's or an object's trace over a rollout).
@@ -151,6 +158,27 @@ fn fit_view(scene: &Scene, frame: &Frame) -> [f32; 4] {
     [b[0] - m, b[1] - m, b[2] + m, b[3] + m]
 }
 
+/// Bounds of the boxes and traces of `frames` (not the whole map: the objects' surroundings),
+/// padded by twice [`FIT_MARGIN_M`]; one view for several frames so that they compare point for
+/// point. The scene's map bounds when the frames hold nothing.
+pub fn fit_frames(scene: &Scene, frames: &[&Frame]) -> [f32; 4] {
+    let mut b = [f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY];
+    let mut add = |p: &[f32; 2]| {
+        if p[0].is_finite() && p[1].is_finite() {
+            b = [b[0].min(p[0]), b[1].min(p[1]), b[2].max(p[0]), b[3].max(p[1])];
+        }
+    };
+    for f in frames {
+        f.boxes.iter().flat_map(|m| m.obb.corners()).for_each(|p| add(&p));
+        f.traces.iter().flat_map(|t| t.points.iter()).for_each(&mut add);
+    }
+    if !(b[0] <= b[2] && b[1] <= b[3]) {
+        return fit_view(scene, &Frame::default());
+    }
+    let m = 2.0 * FIT_MARGIN_M;
+    [b[0] - m, b[1] - m, b[2] + m, b[3] + m]
+}
+
 fn layout(scene: &Scene, frame: &Frame, opts: &RenderOptions) -> Result<View, RenderError> {
     View::new(opts.view.unwrap_or_else(|| fit_view(scene, frame)), opts.size_px)
 }
@@ -235,6 +263,10 @@ fn draw_box(pm: &mut Pixmap, view: &View, m: &BoxMark) {
     let c = box_colour(m.kind, m.is_ego);
     let outline = lighten(c);
     if let Some(p) = path(view, &m.obb.corners(), true) {
+        if m.highlight {
+            let halo = Stroke { width: 5.0, line_join: LineJoin::Round, ..Stroke::default() };
+            pm.stroke_path(&p, &paint(HIGHLIGHT, 255), &halo, Transform::identity(), None);
+        }
         pm.fill_path(&p, &paint(c, BOX_FILL_ALPHA), FillRule::Winding, Transform::identity(), None);
         let stroke = Stroke { width: 1.5, line_join: LineJoin::Round, ..Stroke::default() };
         pm.stroke_path(&p, &paint(outline, 255), &stroke, Transform::identity(), None);
@@ -279,6 +311,25 @@ pub fn side_by_side(left: &Pixmap, right: &Pixmap) -> Result<Pixmap, RenderError
     Ok(pm)
 }
 
+/// `img` below a caption band of `lines`, drawn with [`crate::text`], as wide as the wider of
+/// the two.
+pub fn with_caption(img: &Pixmap, lines: &[String]) -> Result<Pixmap, RenderError> {
+    let text_w = lines.iter().map(|l| crate::text::text_width(l)).fold(0.0f32, f32::max).ceil() as u32 + 24;
+    let band = CAPTION_LINE_PX * lines.len() as u32 + 12;
+    let (width, height) = (img.width().max(text_w), img.height().saturating_add(band));
+    if width > MAX_SIZE_PX || height > MAX_SIZE_PX {
+        return Err(RenderError::Size { width, height });
+    }
+    let mut pm = Pixmap::new(width, height).ok_or(RenderError::Size { width, height })?;
+    pm.fill(tiny_skia::Color::from_rgba8(BACKGROUND[0], BACKGROUND[1], BACKGROUND[2], 255));
+    let ink = paint(CAPTION, 255);
+    for (k, l) in lines.iter().enumerate() {
+        crate::text::draw_text(&mut pm, &ink, 12.0, 8.0 + (k as u32 * CAPTION_LINE_PX) as f32, l);
+    }
+    pm.draw_pixmap(0, band as i32, img.as_ref(), &PixmapPaint::default(), Transform::identity(), None);
+    Ok(pm)
+}
+
 /// Write `p` as a PNG file.
 pub fn save_png(p: &Pixmap, path: &Path) -> Result<(), RenderError> {
     let bytes = p.encode_png().map_err(|e| RenderError::Encode(e.to_string()))?;
@@ -296,7 +347,7 @@ pub fn log_boxes(scene: &Scene, step: usize) -> Vec<BoxMark> {
         .map(|obj| {
             let i = ObjectLogs::at(obj, step);
             let obb = Obb::new(o.x[i], o.y[i], o.heading[i], o.length[obj], o.width[obj]);
-            BoxMark { obb, kind: o.kind[obj], is_ego: obj == scene.sdc_idx }
+            BoxMark { obb, kind: o.kind[obj], is_ego: obj == scene.sdc_idx, highlight: false }
         })
         .collect()
 }
@@ -441,5 +492,53 @@ mod tests {
         assert_eq!((back.width(), back.height()), (pm.width(), pm.height()));
         let _ = std::fs::remove_dir_all(&dir);
         assert!(matches!(save_png(&pm, &dir.join("missing").join("x.png")), Err(RenderError::Io { .. })));
+    }
+
+    #[test]
+    fn highlighted_boxes_get_a_halo_and_frames_fit_their_objects() {
+        let scene = scene();
+        let mut f = frame(&scene);
+        let plain = f.clone();
+        f.boxes[1].highlight = true;
+        // The frames' bounds, not the map's (the map runs from x = −50 to 50): the boxes at log
+        // step 10 and the ego's trace, padded by 2 × FIT_MARGIN_M.
+        let v = fit_frames(&scene, &[&f]);
+        let o = &scene.objects;
+        let ego_x: Vec<f32> = (0..LOG_STEPS).map(|t| o.x[ObjectLogs::at(scene.sdc_idx, t)]).collect();
+        let box_x1 = f.boxes[1].obb.corners().iter().map(|p| p[0]).fold(f32::NEG_INFINITY, f32::max);
+        let right = box_x1.max(ego_x.iter().copied().fold(f32::NEG_INFINITY, f32::max));
+        assert!((v[2] - (right + 2.0 * FIT_MARGIN_M)).abs() < 1e-4, "{v:?}");
+        assert!(v[0] > -50.0 - FIT_MARGIN_M, "{v:?}");
+        let opts = RenderOptions { view: Some(v), ..RenderOptions::default() };
+        let view = View::new(v, opts.size_px).unwrap();
+        let (a, b) = (render(&scene, &f, &opts).unwrap(), render(&scene, &plain, &opts).unwrap());
+        // 1.5 px behind the highlighted box's rear edge (the halo reaches 2.5 px out).
+        let m = &f.boxes[1].obb;
+        let p = [m.cx - m.half_len - 1.5 / view.scale, m.cy + 0.5];
+        assert!(view.scale > 2.0, "a few pixels per metre: {}", view.scale);
+        let (x, y) = view.px(p);
+        let at = |pm: &Pixmap| {
+            let c = pm.pixel(x as u32, y as u32).unwrap().demultiply();
+            [c.red(), c.green(), c.blue()]
+        };
+        assert!(close(at(&a), HIGHLIGHT, 40), "halo pixel {:?}", at(&a));
+        assert!(!close(at(&b), HIGHLIGHT, 40), "no halo without highlight: {:?}", at(&b));
+    }
+
+    #[test]
+    fn captions_go_in_a_band_above_the_image() {
+        let img = render(&scene(), &frame(&scene()), &RenderOptions::default()).unwrap();
+        let lines = vec!["\u{394}\u{3BE} = +0.41".to_string(), "left: original".to_string()];
+        let c = with_caption(&img, &lines).unwrap();
+        let band = CAPTION_LINE_PX * 2 + 12;
+        assert_eq!((c.width(), c.height()), (img.width(), img.height() + band));
+        let lit = |y0: u32, y1: u32| {
+            (y0..y1).any(|y| (0..c.width()).any(|x| c.pixel(x, y).is_some_and(|p| p.red() > 200 && p.blue() > 200)))
+        };
+        assert!(lit(0, band), "caption text is drawn in the band");
+        // The image below is the image, unchanged.
+        assert_eq!(c.pixel(5, band + 5), img.pixel(5, 5));
+        let wide = vec!["x".repeat(MAX_SIZE_PX as usize)];
+        assert!(with_caption(&img, &wide).is_err(), "a caption wider than any image is refused");
     }
 }

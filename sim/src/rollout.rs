@@ -134,7 +134,7 @@ fn frame(scene: &Scene, init: &EpisodeInit, policy: PolicyKind, steps: usize, se
     let o = &scene.objects;
     let boxes = (0..o.num_objects)
         .filter(|&j| w.present[j])
-        .map(|j| BoxMark { obb: w.obb(j, false), kind: o.kind[j], is_ego: j == scene.sdc_idx })
+        .map(|j| BoxMark { obb: w.obb(j, false), kind: o.kind[j], is_ego: j == scene.sdc_idx, highlight: false })
         .collect();
     let log = run_rollout(SimConfig::default(), init, policy, seed, steps);
     let mut traces: Vec<Trace> = Vec::new();
