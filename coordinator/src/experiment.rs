@@ -122,12 +122,56 @@ pub const TARGET_COLUMN: &str = "collision_at_fault";
 pub const TARGET_WINDOW: usize = 10;
 pub const FINAL_FRACTION: f64 = 0.1;
 
-/// What one finished cell holds: its bench report and its training curve.
+/// What one finished cell holds: the bench report of its final policy, that of its
+/// validation-selected policy where it has one, and its training curve.
 #[derive(Debug)]
 pub struct CellResult {
     pub cell: Cell,
     pub bench: Value,
+    pub selected: Option<Value>,
     pub metrics: Vec<Vec<Option<f64>>>,
+}
+
+/// The benchmark columns of the summary's tables, in order.
+const COLUMNS: [(&str, &str); 12] = [
+    ("stage1", "nc"),
+    ("stage1", "dac"),
+    ("stage1", "ttc"),
+    ("stage1", "ep"),
+    ("stage2", "nc"),
+    ("stage2", "dac"),
+    ("stage2", "ttc"),
+    ("stage2", "ep"),
+    ("stage1", "goal"),
+    ("stage2", "goal"),
+    ("stage1", "collision_at_fault"),
+    ("stage2", "collision_at_fault"),
+];
+
+const TABLE_HEAD: &str = "| config | seeds | S1 NC | S1 DAC | S1 TTC | S1 EP | S2 NC | S2 DAC | S2 TTC | S2 EP | S1 goal | S2 goal | S1 at-fault coll. | S2 at-fault coll. |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+
+/// One table row per config: the mean ± t-interval over the benches `pick` returns.
+fn bench_table(
+    by: &BTreeMap<&str, Vec<&CellResult>>,
+    order: &[String],
+    pick: fn(&CellResult) -> Option<&Value>,
+) -> String {
+    let mut s = String::from(TABLE_HEAD);
+    for name in order {
+        let Some(rs) = by.get(name.as_str()) else { continue };
+        let benches: Vec<&Value> = rs.iter().filter_map(|r| pick(r)).collect();
+        if benches.is_empty() {
+            continue;
+        }
+        let mut line = format!("| {name} | {} |", benches.len());
+        for (stage, key) in COLUMNS {
+            let v: Vec<f64> = benches.iter().filter_map(|b| stage_value(b, stage, key)).collect();
+            line.push_str(&format!(" {} |", fmt_pm(&v)));
+        }
+        s.push_str(&line);
+        s.push('\n');
+    }
+    s
 }
 
 fn stage_value(bench: &Value, stage: &str, key: &str) -> Option<f64> {
@@ -151,32 +195,27 @@ pub fn summary(results: &[CellResult], order: &[String], env_steps: u64, baselin
         let same = hashes.iter().all(|x| x == h);
         s.push_str(&format!("Stage-2 set: {h}{}.\n\n", if same { "" } else { " (NOT the same in every cell)" }));
     }
-    s.push_str("| config | seeds | S1 NC | S1 DAC | S1 TTC | S1 EP | S2 NC | S2 DAC | S2 TTC | S2 EP | S1 goal | S2 goal | S1 at-fault coll. | S2 at-fault coll. |\n");
-    s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    s.push_str(&bench_table(&by, order, |r| Some(&r.bench)));
     let col = |rs: &[&CellResult], stage: &str, key: &str| -> Vec<f64> {
         rs.iter().filter_map(|r| stage_value(&r.bench, stage, key)).collect()
     };
-    for name in order {
-        let Some(rs) = by.get(name.as_str()) else { continue };
-        let mut line = format!("| {name} | {} |", rs.len());
-        for (stage, key) in [
-            ("stage1", "nc"),
-            ("stage1", "dac"),
-            ("stage1", "ttc"),
-            ("stage1", "ep"),
-            ("stage2", "nc"),
-            ("stage2", "dac"),
-            ("stage2", "ttc"),
-            ("stage2", "ep"),
-            ("stage1", "goal"),
-            ("stage2", "goal"),
-            ("stage1", "collision_at_fault"),
-            ("stage2", "collision_at_fault"),
-        ] {
-            line.push_str(&format!(" {} |", fmt_pm(&col(rs, stage, key))));
-        }
-        s.push_str(&line);
-        s.push('\n');
+    if results.iter().any(|r| r.selected.is_some()) {
+        let versions: Vec<String> = results
+            .iter()
+            .filter_map(|r| {
+                let sel = r.selected.as_ref()?.get("policy_version")?.as_u64()?;
+                let fin = r.bench.get("policy_version")?.as_u64()?;
+                Some(format!("{}-s{} v{sel} of v{fin}", r.cell.config, r.cell.seed))
+            })
+            .collect();
+        s.push_str(&format!(
+            "\n## The validation-selected policies\n\nThe same benchmark of each cell's selected policy: the checkpoint with the \
+             most clean episodes (goal, no collision, never off-road, TTC passed) on validation scenes disjoint from the \
+             benchmark's (`coordinator select`, `run.select_scenes`). Only cells whose checkpoints were kept have one: \
+             {}.\n\n",
+            versions.join(", ")
+        ));
+        s.push_str(&bench_table(&by, order, |r| r.selected.as_ref()));
     }
     // Steps and km to reach the baseline's final training at-fault collision rate.
     let finals: Vec<f64> = by
@@ -288,5 +327,28 @@ mod tests {
         assert!(cells("no_such_config_here", 1).is_err());
         assert!(cells(&a.display().to_string(), 0).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn summary_tables_the_final_and_the_selected_policies() {
+        let bench = |v: u64, nc: f64| {
+            serde_json::json!({
+                "policy_version": v,
+                "stage1": {"report": {"nc": nc, "goal": 50.0}},
+                "stage2": {"report": {"nc": nc - 10.0}},
+            })
+        };
+        let cell = |seed| Cell { config: "a".into(), path: "a.toml".into(), seed };
+        let rs = vec![
+            CellResult { cell: cell(1), bench: bench(900, 90.0), selected: Some(bench(300, 98.0)), metrics: vec![] },
+            CellResult { cell: cell(2), bench: bench(900, 92.0), selected: None, metrics: vec![] },
+        ];
+        let s = summary(&rs, &["a".into()], 1000, "a");
+        // The final policies over two seeds: NC 91 ± 12.706·1/√2·√2 = 12.7.
+        assert!(s.contains("| a | 2 | 91.0 ± 12.7 |"), "{s}");
+        // The selected one, from the one cell that has it, and which version it was.
+        assert!(s.contains("## The validation-selected policies"), "{s}");
+        assert!(s.contains("a-s1 v300 of v900"), "{s}");
+        assert!(s.contains("| a | 1 | 98.0 |"), "{s}");
     }
 }

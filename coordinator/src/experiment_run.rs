@@ -62,6 +62,9 @@ pub fn experiment(
     let done_before = cells.iter().filter(|c| c.dir(out).join("bench.json").is_file()).count();
     if report_only {
         write_outputs(&cells, &order, out, budget, baseline)?;
+        if let Err(e) = scene_renders(&cells, out) {
+            println!("experiment: no scene renders: {e:#}");
+        }
         println!(
             "experiment: {done_before} of {n} cells finished; summary in {}, Fig. 3 in {}",
             out.join("summary.md").display(),
@@ -74,6 +77,18 @@ pub fn experiment(
         order.len(),
         out.display()
     );
+    // Finished cells that still have their checkpoints but no selected policy yet (cells run
+    // before selection existed): select and benchmark now, before training anything.
+    for cell in &cells {
+        let dir = cell.dir(out);
+        if dir.join("bench.json").is_file()
+            && !dir.join("selected/bench.json").is_file()
+            && dir.join("run/checkpoints").is_dir()
+        {
+            select_and_bench(&format!("{} seed {}", cell.config, cell.seed), &dir)?;
+            write_outputs(&cells, &order, out, budget, baseline)?;
+        }
+    }
     let mut spent: Vec<f64> = Vec::new();
     for (i, cell) in cells.iter().enumerate() {
         let dir = cell.dir(out);
@@ -121,17 +136,148 @@ pub fn experiment(
         let cfg = load_config(&cell.path, sets)?;
         println!("{tag}: benchmarking v{} ({:.0} s of training)", latest.trim(), t0.elapsed().as_secs_f64());
         crate::run_bench(&kept, &cfg, Path::new(tpsp_sim::source::STAGE2_FILE), tpsp_sim::source::STAGE_SCENES, &dir)?;
+        select_and_bench(&tag, &dir)?;
         let secs = t0.elapsed().as_secs_f64();
         std::fs::write(dir.join("cell.json"), format!("{{\"seconds\": {secs:.1}, \"env_steps\": {budget}}}\n"))?;
         spent.push(secs);
         write_outputs(&cells, &order, out, budget, baseline)?;
     }
     write_outputs(&cells, &order, out, budget, baseline)?;
+    if let Err(e) = scene_renders(&cells, out) {
+        println!("experiment: no scene renders: {e:#}");
+    }
     println!(
         "experiment: summary in {}, Fig. 3 in {}",
         out.join("summary.md").display(),
         out.join("fig3.png").display()
     );
+    Ok(())
+}
+
+/// Select the cell's policy on validation ([`crate::select_run::select`], under the config its
+/// run recorded) and benchmark it into `DIR/selected/`.
+fn select_and_bench(tag: &str, dir: &Path) -> Result<()> {
+    let run = dir.join("run");
+    let text = std::fs::read_to_string(run.join("config.toml"))
+        .with_context(|| format!("{tag}: reading {}/config.toml", run.display()))?;
+    let cfg = RunConfig::from_layers(&[&text], &[])?;
+    let Some(v) = crate::select_run::select(&run, &cfg)? else { return Ok(()) };
+    let sel = dir.join("selected");
+    std::fs::create_dir_all(&sel)?;
+    for f in ["select.json", "select.md"] {
+        std::fs::copy(run.join("eval").join(f), sel.join(f))?;
+    }
+    let kept = sel.join("policy-selected.safetensors");
+    std::fs::copy(run.join(format!("checkpoints/policy-v{v}.safetensors")), &kept)?;
+    println!("{tag}: benchmarking the selected v{v}");
+    crate::run_bench(&kept, &cfg, Path::new(tpsp_sim::source::STAGE2_FILE), tpsp_sim::source::STAGE_SCENES, &sel)
+}
+
+/// One entry of a run's buffer B (`buffer.jsonl`).
+#[derive(serde::Deserialize)]
+struct BufferEntry {
+    scene_id: String,
+    z: serde_json::Value,
+    dxi: f64,
+    version: u64,
+}
+
+/// The paper's Fig. 2 at this scale: the top-Δξ entries of B (one per family, three families)
+/// of the first perturbing cell that kept its run, `tpsp` first, each rendered by `actor
+/// render` with the checkpoint of π_θ̄ at the time the entry was stored (the latest kept at or
+/// before its version) into `OUT/scenes/`, with `OUT/scenes/README.md` listing them.
+fn scene_renders(cells: &[experiment::Cell], out: &Path) -> Result<()> {
+    let mut with_buffer: Vec<&experiment::Cell> =
+        cells.iter().filter(|c| c.dir(out).join("run/buffer.jsonl").is_file()).collect();
+    with_buffer.sort_by_key(|c| (c.config != "tpsp", c.seed));
+    let Some(cell) = with_buffer.first() else {
+        bail!("no finished perturbing cell kept its run directory (run/buffer.jsonl)");
+    };
+    let run = cell.dir(out).join("run");
+    let text = std::fs::read_to_string(run.join("config.toml"))?;
+    let cfg = RunConfig::from_layers(&[&text], &[])?;
+    let mut entries: Vec<BufferEntry> = Vec::new();
+    for (i, line) in std::fs::read_to_string(run.join("buffer.jsonl"))?.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        entries.push(
+            serde_json::from_str(line).with_context(|| format!("{}/buffer.jsonl line {}", run.display(), i + 1))?,
+        );
+    }
+    entries.sort_by(|a, b| b.dxi.total_cmp(&a.dxi));
+    let mut picked: Vec<&BufferEntry> = Vec::new();
+    for e in &entries {
+        let family = e.scene_id.split('/').nth(1).unwrap_or("");
+        if picked.len() < 3 && !picked.iter().any(|p| p.scene_id.split('/').nth(1) == Some(family)) {
+            picked.push(e);
+        }
+    }
+    let mut kept: Vec<u64> = std::fs::read_dir(run.join("checkpoints"))?
+        .filter_map(|e| {
+            let n = e.ok()?.file_name().to_string_lossy().into_owned();
+            n.strip_prefix("policy-v")?.strip_suffix(".safetensors")?.parse().ok()
+        })
+        .collect();
+    kept.sort_unstable();
+    let dir = out.join("scenes");
+    std::fs::create_dir_all(&dir)?;
+    let tag = format!("{}-s{}", cell.config, cell.seed);
+    let mut md = format!(
+        "# Scene renders (Fig. 2)\n\nThe highest-Δξ entries of buffer B of the `{tag}` cell, one per family: the scene \
+         as drawn (left) and as perturbed by the stored z (right), each with the greedy rollout of π_θ̄ (the checkpoint \
+         kept at or before the policy version the entry was stored at), the objects z perturbs outlined in yellow, the \
+         ego in pink. Δξ in B comes from the training's paired rollouts (sampled actions); the caption's from these \
+         greedy ones. Drawn by `actor render` (`coordinator experiment` writes them).\n\n\
+         | render | scene | Δξ in B | stored at | policy | ξ original | ξ perturbed | Δξ greedy | original | perturbed |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n"
+    );
+    let actor = tpsp_coordinator::supervisor::sibling_binary("actor");
+    for (k, e) in picked.iter().enumerate() {
+        let Some(&v) = kept.iter().rev().find(|&&v| v <= e.version).or(kept.first()) else {
+            bail!("no checkpoints in {}", run.join("checkpoints").display());
+        };
+        let stem = format!("{tag}-top{}-{}", k + 1, e.scene_id.trim_start_matches("gen/").replace('/', "-"));
+        let zfile = dir.join(format!("{stem}.z.json"));
+        std::fs::write(&zfile, serde_json::to_string_pretty(&e.z)? + "\n")?;
+        let png = dir.join(format!("{stem}.png"));
+        let note = format!(
+            "stored in B at policy v{}: \u{394}\u{3BE} {:+.3} (training rollouts, sampled actions)",
+            e.version, e.dxi
+        );
+        let o = std::process::Command::new(&actor)
+            .arg("render")
+            .arg("--policy")
+            .arg(run.join(format!("checkpoints/policy-v{v}.safetensors")))
+            .args(["--scene", &e.scene_id, "--note", &note, "--traffic", cfg.sim.traffic.as_str()])
+            .args(["--offroad-ends-episode", if cfg.sim.offroad_ends_episode { "true" } else { "false" }])
+            .arg("--z")
+            .arg(&zfile)
+            .arg("--out")
+            .arg(&png)
+            .output()
+            .context("starting actor render")?;
+        if !o.status.success() {
+            bail!("actor render {}: {}", e.scene_id, String::from_utf8_lossy(&o.stderr));
+        }
+        let s: serde_json::Value = serde_json::from_slice(o.stdout.trim_ascii())
+            .with_context(|| format!("actor render's summary: {}", String::from_utf8_lossy(&o.stdout)))?;
+        let f = |k: &str| s.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+        let t = |k: &str| s.get(k).and_then(|x| x.as_str()).unwrap_or("").to_string();
+        md.push_str(&format!(
+            "| [{stem}.png]({stem}.png) | {} | {:+.3} | v{} | v{v} | {:.3} | {:.3} | {:+.3} | {} | {} |\n",
+            e.scene_id,
+            e.dxi,
+            e.version,
+            f("xi_org"),
+            f("xi_per"),
+            f("delta_xi"),
+            t("outcome_org"),
+            t("outcome_per")
+        ));
+        println!("experiment: rendered {}", png.display());
+    }
+    std::fs::write(dir.join("README.md"), md)?;
     Ok(())
 }
 
@@ -144,7 +290,11 @@ fn results(cells: &[experiment::Cell], out: &Path) -> Result<Vec<CellResult>> {
         let bench = serde_json::from_str(&text).with_context(|| format!("{}/bench.json", dir.display()))?;
         let metrics = tpsp_coordinator::rundir::RunDir::read_metrics(&dir.join("metrics.csv"))
             .with_context(|| format!("{}/metrics.csv", dir.display()))?;
-        rs.push(CellResult { cell: c.clone(), bench, metrics });
+        let selected = match std::fs::read_to_string(dir.join("selected/bench.json")) {
+            Ok(t) => Some(serde_json::from_str(&t).with_context(|| format!("{}/selected/bench.json", dir.display()))?),
+            Err(_) => None,
+        };
+        rs.push(CellResult { cell: c.clone(), bench, selected, metrics });
     }
     Ok(rs)
 }

@@ -12,6 +12,7 @@ pub mod http;
 pub mod ladder;
 pub mod plot;
 pub mod rundir;
+pub mod select;
 pub mod server;
 pub mod service;
 pub mod state;

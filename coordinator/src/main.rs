@@ -18,6 +18,7 @@ use tpsp_sim::source::SceneSource;
 
 mod experiment_run;
 mod ladder_run;
+mod select_run;
 
 /// The embedded default run: full TPSP on generated scenes with the single_host preset.
 const DEFAULT_CONFIG: &str = include_str!("../../configs/tpsp.toml");
@@ -149,9 +150,19 @@ enum Cmd {
         /// Override one key in every cell (repeatable).
         #[arg(long = "set")]
         sets: Vec<String>,
-        /// Train nothing: rewrite summary.md and fig3.png from the finished cells.
+        /// Train nothing: rewrite summary.md, fig3.png and the scene renders from the finished cells.
         #[arg(long)]
         report_only: bool,
+    },
+    /// Select a finished run's policy: validate some of its checkpoints on run.select_scenes
+    /// and name the one with the most clean episodes (`coordinator up` does this at the end).
+    Select {
+        /// The run directory (its config.toml gives the validation settings).
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Override one key of the run's config, e.g. --set run.select_candidates=32.
+        #[arg(long = "set")]
+        sets: Vec<String>,
     },
     /// Show a running coordinator's stats.
     Stats {
@@ -239,6 +250,7 @@ fn run() -> Result<()> {
         Cmd::Experiment { configs, seeds, env_steps, out, baseline, sets, report_only } => {
             experiment_run::experiment(&configs, seeds, env_steps, &out, &baseline, &sets, report_only)
         }
+        Cmd::Select { run_dir, sets } => select_run::select_cmd(&run_dir, &sets),
     }
 }
 
@@ -596,7 +608,17 @@ async fn up(
         let Some(v) = latest else {
             bail!("no checkpoint was written, so there is nothing to evaluate (see {})", root.join("logs").display());
         };
-        for (label, version) in [("initial", 1u64), ("final", v)] {
+        // The selected policy, chosen on validation scenes disjoint from the held-out ones.
+        let selected = match select_run::select(&root, &cfg) {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("coordinator: checkpoint selection failed, so only the final policy is evaluated: {e:#}");
+                None
+            }
+        };
+        let mut labels = vec![("initial", 1u64), ("final", v)];
+        labels.extend(selected.map(|s| ("selected", s)));
+        for (label, version) in labels {
             let policy = ckpt.join(format!("policy-v{version}.safetensors"));
             if !policy.exists() {
                 eprintln!("coordinator: {} is missing; skipping the {label} evaluation", policy.display());
@@ -619,30 +641,73 @@ async fn up(
                 )?;
             }
         }
-        // The final policy on the real scenes, every vehicle as the ego once.
+        // The final (and the selected) policy on the real scenes, every vehicle as the ego once.
         match real_scene_dir() {
             Some(dir) => {
-                let policy = ckpt.join(format!("policy-v{v}.safetensors"));
-                eprintln!(
-                    "coordinator: evaluating the final policy on the real scenes in {} (every vehicle as ego)",
-                    dir.display()
-                );
-                let sim = EvalSim { all_egos: true, ..EvalSim::of(&cfg) };
-                run_eval(
-                    &policy,
-                    &format!("dir:{}", dir.display()),
-                    1,
-                    &root.join("eval").join("final-real.json"),
-                    None,
-                    &sim,
-                )?;
+                let mut which = vec![("final", v)];
+                which.extend(selected.map(|s| ("selected", s)));
+                for (label, version) in which {
+                    let policy = ckpt.join(format!("policy-v{version}.safetensors"));
+                    eprintln!(
+                        "coordinator: evaluating the {label} policy (v{version}) on the real scenes in {} (every vehicle as ego)",
+                        dir.display()
+                    );
+                    let sim = EvalSim { all_egos: true, ..EvalSim::of(&cfg) };
+                    run_eval(
+                        &policy,
+                        &format!("dir:{}", dir.display()),
+                        1,
+                        &root.join("eval").join(format!("{label}-real.json")),
+                        None,
+                        &sim,
+                    )?;
+                }
             }
             None => eprintln!(
                 "coordinator: no real scenes in $TPSP_DATA_DIR or ../shared/data/gpudrive_examples; skipping the real-scene evaluation"
             ),
         }
+        print!("{}", eval_summary(&root.join("eval")));
     }
     Ok(())
+}
+
+/// The end-of-run table: every greedy evaluation in `eval/` side by side (the sampled ones and
+/// the intervals are in the JSON files).
+fn eval_summary(eval: &Path) -> String {
+    let mut s = format!("\nSummary of the held-out evaluations (greedy; 95% intervals in {}/*.json)\n", eval.display());
+    s.push_str(&format!(
+        "  {:<26} {:>9} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>10} {:>9}\n",
+        "policy", "episodes", "NC", "DAC", "TTC", "EP", "goal", "coll.", "at fault", "off-road"
+    ));
+    let mut rows = 0;
+    for (label, file) in [
+        ("initial", "initial.json"),
+        ("final", "final.json"),
+        ("selected", "selected.json"),
+        ("final, real scenes", "final-real.json"),
+        ("selected, real scenes", "selected-real.json"),
+    ] {
+        let Ok(text) = std::fs::read_to_string(eval.join(file)) else { continue };
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else { continue };
+        let f = |k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+        let version = v.get("policy_version").and_then(|x| x.as_u64()).unwrap_or(0);
+        s.push_str(&format!(
+            "  {:<26} {:>9} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>10.1} {:>9.1}\n",
+            format!("{label} v{version}"),
+            v.get("episodes").and_then(|x| x.as_u64()).unwrap_or(0),
+            f("nc"),
+            f("dac"),
+            f("ttc"),
+            f("ep"),
+            f("goal"),
+            f("collision"),
+            f("collision_at_fault"),
+            f("off_road")
+        ));
+        rows += 1;
+    }
+    if rows == 0 { String::new() } else { s }
 }
 
 /// How `actor eval` simulates: the run's traffic mode and off-road rule, and whether every
@@ -681,6 +746,30 @@ fn run_eval(
     sample: Option<u64>,
     sim: &EvalSim<'_>,
 ) -> Result<()> {
+    run_eval_to(policy, scenes, episodes, out, sample, sim, false)
+}
+
+/// [`run_eval`] without the table on stdout (the JSON report is written all the same).
+fn run_eval_quiet(
+    policy: &Path,
+    scenes: &str,
+    episodes: usize,
+    out: &Path,
+    sample: Option<u64>,
+    sim: &EvalSim<'_>,
+) -> Result<()> {
+    run_eval_to(policy, scenes, episodes, out, sample, sim, true)
+}
+
+fn run_eval_to(
+    policy: &Path,
+    scenes: &str,
+    episodes: usize,
+    out: &Path,
+    sample: Option<u64>,
+    sim: &EvalSim<'_>,
+    quiet: bool,
+) -> Result<()> {
     let actor = sibling_binary("actor");
     let mut cmd = std::process::Command::new(&actor);
     cmd.args(["eval", "--policy"]).arg(policy);
@@ -693,6 +782,9 @@ fn run_eval(
     }
     if let Some(seed) = sample {
         cmd.args(["--sample", &seed.to_string()]);
+    }
+    if quiet {
+        cmd.stdout(std::process::Stdio::null());
     }
     let status = cmd.status().with_context(|| format!("starting {}", actor.display()))?;
     if !status.success() {

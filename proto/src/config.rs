@@ -23,6 +23,14 @@ pub struct RunSection {
     pub eval_scenes: String,
     /// Evaluation episodes at the end of a run (default 100).
     pub eval_episodes: u32,
+    /// Validation scenes for checkpoint selection (`coordinator/src/select.rs`): generated seeds
+    /// disjoint from `scenes` and `eval_scenes` (default `gen:*@200000..200100`).
+    pub select_scenes: String,
+    /// Validation episodes per candidate checkpoint; 0 turns selection off (default 500).
+    pub select_episodes: u32,
+    /// Checkpoints validated, spread evenly over the run, the latest always among them
+    /// (default 16).
+    pub select_candidates: u32,
 }
 
 impl Default for RunSection {
@@ -34,6 +42,9 @@ impl Default for RunSection {
             scenes: "gen:*@0..10000".into(),
             eval_scenes: "gen:*@100000..100100".into(),
             eval_episodes: 100,
+            select_scenes: "gen:*@200000..200100".into(),
+            select_episodes: 500,
+            select_candidates: 16,
         }
     }
 }
@@ -377,10 +388,31 @@ impl RunConfig {
         if self.run.env_steps == 0 {
             e.push("run.env_steps must be ≥ 1".into());
         }
-        for (k, v) in [("run.scenes", &self.run.scenes), ("run.eval_scenes", &self.run.eval_scenes)] {
-            if let Err(err) = v.parse::<tpsp_sim::source::SourceSpec>() {
-                e.push(format!("{k}: {err}"));
+        let mut specs = Vec::new();
+        for (k, v) in [
+            ("run.scenes", &self.run.scenes),
+            ("run.eval_scenes", &self.run.eval_scenes),
+            ("run.select_scenes", &self.run.select_scenes),
+        ] {
+            match v.parse::<tpsp_sim::source::SourceSpec>() {
+                Ok(s) => specs.push((k, s)),
+                Err(err) => e.push(format!("{k}: {err}")),
             }
+        }
+        // Selection must not see the scenes it is judged on, nor those it trained on.
+        if let Some((_, sel)) = specs.iter().find(|(k, _)| *k == "run.select_scenes") {
+            for (k, other) in specs.iter().filter(|(k, _)| *k != "run.select_scenes") {
+                if self.run.select_episodes > 0 && sel.overlaps(other) {
+                    e.push(format!(
+                        "run.select_scenes ({}) shares scenes with {k} ({}); pick a disjoint seed range",
+                        self.run.select_scenes,
+                        if *k == "run.scenes" { &self.run.scenes } else { &self.run.eval_scenes }
+                    ));
+                }
+            }
+        }
+        if self.run.select_episodes > 0 && self.run.select_candidates == 0 {
+            e.push("run.select_candidates must be ≥ 1 while run.select_episodes > 0".into());
         }
         let a = &self.actor;
         if a.num_actors == 0 || a.num_actors > 256 {
@@ -580,6 +612,23 @@ mod tests {
         for k in ["perturber.mode", "buffer.p_end", "perturber.z_max.obj_dv"] {
             assert!(e.contains(k), "{e}");
         }
+    }
+
+    #[test]
+    fn select_scenes_must_be_disjoint_from_training_and_held_out() {
+        let e = |sets: &[&str]| {
+            RunConfig::from_layers(&[""], &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+                .err()
+                .map(|e| e.to_string())
+        };
+        assert_eq!(e(&[]), None);
+        let msg = e(&["run.select_scenes=gen:*@100050..100060"]).unwrap();
+        assert!(msg.contains("run.select_scenes") && msg.contains("run.eval_scenes"), "{msg}");
+        let msg = e(&["run.select_scenes=gen:merge@5..6"]).unwrap();
+        assert!(msg.contains("run.scenes"), "{msg}");
+        // Off, the range is not checked.
+        assert_eq!(e(&["run.select_scenes=gen:merge@5..6", "run.select_episodes=0"]), None);
+        assert!(e(&["run.select_candidates=0"]).unwrap().contains("run.select_candidates"));
     }
 
     #[test]

@@ -73,6 +73,25 @@ impl std::str::FromStr for SourceSpec {
     }
 }
 
+impl SourceSpec {
+    /// Whether the two sources can yield a common scene: generated sources that share a family
+    /// and a seed, or folders (or files) one of which lies inside the other. A folder and a
+    /// generated source never overlap.
+    pub fn overlaps(&self, other: &SourceSpec) -> bool {
+        match (self, other) {
+            (SourceSpec::Gen { families: fa, seeds: a }, SourceSpec::Gen { families: fb, seeds: b }) => {
+                fa.iter().any(|f| fb.contains(f)) && a.start < b.end && b.start < a.end
+            }
+            (SourceSpec::Dir(a), SourceSpec::Dir(b)) => {
+                let canon = |p: &PathBuf| std::fs::canonicalize(p).unwrap_or_else(|_| p.clone());
+                let (a, b) = (canon(a), canon(b));
+                a.starts_with(&b) || b.starts_with(&a)
+            }
+            _ => false,
+        }
+    }
+}
+
 /// A scene source with a lazy, bounded cache of compiled scenes.
 #[derive(Debug)]
 pub struct SceneSource {
@@ -274,5 +293,18 @@ mod tests {
         assert_eq!(a.id, "gen/intersection/11");
         assert!(src.get(6).is_err());
         assert!(src.index_of("gen/intersection/99").is_err());
+    }
+
+    #[test]
+    fn overlaps_by_family_and_seed() {
+        let o = |a: &str, b: &str| a.parse::<SourceSpec>().unwrap().overlaps(&b.parse().unwrap());
+        assert!(o("gen:*@0..10000", "gen:merge@9999..10001"));
+        // Half-open ranges: 0..100 and 100..200 share no seed.
+        assert!(!o("gen:*@0..100", "gen:*@100..200"));
+        assert!(!o("gen:cut_in@0..100", "gen:merge@0..100"));
+        assert!(!o("gen:*@200000..200100", "gen:*@100000..100500"));
+        assert!(o("dir:/a/b", "dir:/a"));
+        assert!(!o("dir:/a/b", "dir:/a/c"));
+        assert!(!o("dir:/a", "gen:*@0..10"));
     }
 }

@@ -28,6 +28,8 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
             "--set",
             "run.eval_episodes=8",
             "--set",
+            "run.select_episodes=8",
+            "--set",
             "actor.num_envs=16",
             "--set",
             "actor.chunk_steps=32",
@@ -181,6 +183,20 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
         }
     }
     assert!(stdout.contains("evaluation of policy"), "{stdout}");
+    // Checkpoint selection on the validation scenes: the selected version is one of the
+    // validated candidates, the latest among them, and it was evaluated like the final one.
+    let sel: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("eval/select.json")).expect("eval/select.json"))
+            .expect("select JSON");
+    let versions: Vec<u64> =
+        sel["candidates"].as_array().expect("candidates").iter().filter_map(|c| c["version"].as_u64()).collect();
+    let latest: u64 = std::fs::read_to_string(run_dir.join("checkpoints/latest")).unwrap().trim().parse().unwrap();
+    assert!(versions.contains(&latest) && versions.contains(&sel["selected"].as_u64().unwrap_or(0)), "{sel}");
+    let selected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("eval/selected.json")).expect("eval/selected.json"))
+            .expect("selected JSON");
+    assert_eq!(selected["policy_version"], sel["selected"], "{selected}");
+    assert!(stdout.contains("Summary of the held-out evaluations"), "{stdout}");
     assert!(run_dir.join("plots/return.png").exists() || run_dir.join("plots/sps.png").exists());
 
     // Prometheus: the scrape parses with the Prometheus project's parser and holds the run.
