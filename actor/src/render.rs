@@ -214,11 +214,12 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
-    /// The objects z perturbs are the highlighted boxes, and only they.
+    /// The objects z selects are the highlighted boxes, and only they. (A zero entry: a changed
+    /// clock could keep the object out at t₀, under the feasible start.)
     #[test]
     fn perturbed_objects_are_highlighted() {
         let (policy, scene) = setup();
-        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: -0.3, dt_s: 0.0 }], EgoPerturbation::default())
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.0, dt_s: 0.0 }], EgoPerturbation::default())
             .unwrap();
         let init = apply(&scene, &z).unwrap();
         let t = traced_rollout(&policy, &init, SimConfig::default(), ThreatConfig::default(), &[1]).unwrap();

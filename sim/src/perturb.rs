@@ -296,25 +296,68 @@ fn ego_start(scene: &Scene, ego: &EgoPerturbation) -> EgoStart {
     }
 }
 
-/// Does an ego box at `start` overlap any object present at t₀ or any road edge?
+/// The feasible start (*ours*): at t₀ the ego must be able to stop for every object near it.
+/// Extra clearance on every side of an object's box, m.
+pub const START_MARGIN_M: f32 = 1.0;
+/// The braking the ego is assumed to manage at once, m/s² (the dynamics allow 4).
+pub const START_BRAKE_MPS2: f32 = 3.0;
+
+/// The margin around an object at t₀ that an ego closing in on it at `closing` m/s needs to
+/// stop short of it: [`START_MARGIN_M`], one step of reaction, and the braking distance at
+/// [`START_BRAKE_MPS2`].
+pub fn stopping_margin(closing: f32) -> f32 {
+    let c = closing.max(0.0);
+    START_MARGIN_M + c * crate::scene::DT_S + c * c / (2.0 * START_BRAKE_MPS2)
+}
+
+/// Does an object box `obj` moving at `ov` leave the ego box `ego` moving at `ev` too little
+/// room to stop at t₀: does `obj` grown by [`stopping_margin`] of their closing speed (along
+/// the line between their centres) intersect `ego`?
+pub fn start_conflict(ego: &Obb, ev: [f32; 2], obj: &Obb, ov: [f32; 2]) -> bool {
+    let (dx, dy) = (obj.cx - ego.cx, obj.cy - ego.cy);
+    let d = (dx * dx + dy * dy).sqrt().max(1e-6);
+    let closing = ((ev[0] - ov[0]) * dx + (ev[1] - ov[1]) * dy) / d;
+    let g = stopping_margin(closing);
+    Obb::new(obj.cx, obj.cy, obj.heading, 2.0 * (obj.half_len + g), 2.0 * (obj.half_wid + g)).intersects(ego)
+}
+
+fn ego_box(scene: &Scene, start: &EgoStart) -> (Obb, [f32; 2]) {
+    let o = &scene.objects;
+    let (s, c) = start.heading.sin_cos();
+    (
+        Obb::new(start.x, start.y, start.heading, o.length[scene.sdc_idx], o.width[scene.sdc_idx]),
+        [start.speed * c, start.speed * s],
+    )
+}
+
+/// Is an ego start infeasible: does its box overlap any object present at t₀ or any road
+/// edge, or leave it too little room to stop ([`start_conflict`]) for an object on its logged
+/// clock that the logged start left room for? (Objects on changed clocks that conflict with the
+/// start wait at t₀ instead: `World::reset`.)
 fn start_overlaps(scene: &Scene, p: &Perturbation, start: &EgoStart) -> bool {
     let o = &scene.objects;
-    let ego = Obb::new(start.x, start.y, start.heading, o.length[scene.sdc_idx], o.width[scene.sdc_idx]);
+    let (ego, ev) = ego_box(scene, start);
+    let (logged, lv) = ego_box(scene, &ego_start(scene, &EgoPerturbation::default()));
     for j in 0..o.num_objects {
         if j == scene.sdc_idx {
             continue;
         }
         let (dv, dt) = p.clock_of(j);
-        if let Some(s) = replay(o, j, 0, dv, dt / crate::scene::DT_S)
-            && ego.intersects(&Obb::new(s.x, s.y, s.heading, o.length[j], o.width[j]))
-        {
+        let Some(s) = replay(o, j, 0, dv, dt / crate::scene::DT_S) else { continue };
+        let b = Obb::new(s.x, s.y, s.heading, o.length[j], o.width[j]);
+        if ego.intersects(&b) {
+            return true;
+        }
+        let ov = [s.vx, s.vy];
+        if dv == 0.0 && dt == 0.0 && start_conflict(&ego, ev, &b, ov) && !start_conflict(&logged, lv, &b, ov) {
             return true;
         }
     }
     crate::world::collision::touches_edge(&scene.map, &ego)
 }
 
-/// Apply z to a scene. An ego start that overlaps an object or a road edge is halved up to
+/// Apply z to a scene. An ego start that overlaps an object or a road edge, or leaves the ego
+/// too little room to stop for an object ([`start_conflict`]), is halved up to
 /// [`MAX_EGO_HALVINGS`] times, then dropped; the result says so.
 pub fn apply(scene: &Arc<Scene>, z: &Perturbation) -> Result<EpisodeInit, PerturbError> {
     let n = scene.objects.num_objects;
@@ -421,11 +464,12 @@ mod tests {
 
     #[test]
     fn ego_offset_into_a_car_is_shrunk() {
-        // Lead 6 m ahead (centre to centre; boxes 4.5 m long leave a 1.5 m gap).
-        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(6.0, 0.0, 10.0)], 5.5));
+        // Lead 7 m ahead (centre to centre; boxes 4.5 m long leave a 2.5 m gap), same speed.
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(7.0, 0.0, 10.0)], 5.5));
         let ego = EgoPerturbation { ds_m: 4.0, ..Default::default() };
         let init = apply(&scene, &Perturbation::new(&[], ego).unwrap()).unwrap();
-        // 4 m overlaps; 2 m overlaps (gap 1.5 m); 1 m fits.
+        // 4 m overlaps; 2 m leaves 0.5 m, under the stopping margin (1 m at no closing speed);
+        // 1 m leaves 1.5 m: fits.
         assert_eq!(init.adjustment, EgoAdjustment { halvings: 2, dropped: false });
         assert_eq!(init.perturbation.ego.ds_m, 1.0);
         // An offset that never fits is dropped.
@@ -433,6 +477,26 @@ mod tests {
         let init = apply(&scene, &Perturbation::new(&[], ego).unwrap()).unwrap();
         assert_eq!(init.adjustment, EgoAdjustment { halvings: 3, dropped: true });
         assert!(init.perturbation.ego.is_zero());
+    }
+
+    #[test]
+    fn ego_start_that_cannot_stop_for_a_slower_lead_is_shrunk() {
+        // Ego at x = 10 (10 m/s), lead at 30 (5 m/s): a 15.5 m gap; closing at 5 m/s the ego
+        // needs 1 + 0.1·5 + 5²/(2·3) = 5.67 m. Moved 12 m forward it has 3.5 m: too little, though
+        // the boxes do not overlap; halved to 6 m it has 9.5 m: kept.
+        assert!((stopping_margin(5.0) - (1.5 + 25.0 / 6.0)).abs() < 1e-6);
+        assert_eq!(stopping_margin(-3.0), START_MARGIN_M);
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(25.0, 0.0, 5.0)], 5.5));
+        let ego = EgoPerturbation { ds_m: 12.0, ..Default::default() };
+        let init = apply(&scene, &Perturbation::new(&[], ego).unwrap()).unwrap();
+        assert_eq!(init.adjustment, EgoAdjustment { halvings: 1, dropped: false });
+        assert_eq!(init.perturbation.ego.ds_m, 6.0);
+        // A lead that the logged start is already that close to does not shrink the offset:
+        // the log is what it is (lead at 15, 0.5 m gap; a 0.2 m offset leaves 0.3 m).
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(10.0, 0.0, 5.0)], 5.5));
+        let ego = EgoPerturbation { ds_m: 0.2, ..Default::default() };
+        let init = apply(&scene, &Perturbation::new(&[], ego).unwrap()).unwrap();
+        assert_eq!(init.adjustment, EgoAdjustment::default());
     }
 
     #[test]

@@ -270,6 +270,22 @@ impl World {
                 }
             }
         }
+        // The feasible start (`perturb::start_conflict`): an object whose clock z changed and
+        // that the ego could not stop for at t₀ is not there yet; it waits at its entry point
+        // and enters through the spawn gate, as a delayed object does.
+        let e = self.agents[0] as usize;
+        let (ego, ev) = (self.obb(e, false), [self.vx[e], self.vy[e]]);
+        for j in 0..n {
+            if self.agent_of[j] == NOT_AGENT
+                && self.present[j]
+                && (self.clock_dv[j] != 0.0 || self.clock_shift_steps[j] != 0.0)
+                && crate::perturb::start_conflict(&ego, ev, &self.obb(j, false), [self.vx[j], self.vy[j]])
+            {
+                self.present[j] = false;
+                self.traffic_live[j] = false;
+                self.clock_shift_steps[j] += 1.0;
+            }
+        }
         let na = self.agents.len();
         self.done.clear();
         self.done.resize(na, false);
@@ -839,6 +855,27 @@ mod tests {
         }
         // Objects on their logged clocks are never held: unperturbed, the lead is there at t₀.
         assert_eq!(first_present(&cars, &Perturbation::ZERO, SimConfig::default()).0, Some(1));
+    }
+
+    #[test]
+    fn an_object_moved_onto_the_ego_at_t0_waits() {
+        // Ego at x = 10 m at t₀ (10 m/s); a follower at x = −5 (15 m/s). Its clock advanced by
+        // 1 s puts it at log step 20, x = −20 + 30 = 10: on the ego. It is not there at t₀; it
+        // waits at that entry point and enters through the spawn gate (with no clearance: once
+        // the ego, at 10 + k, is a box length clear of x = 10, k = 5). Unperturbed it is there at
+        // t₀. An advance of 0.5 s puts it at x = 2.5, 7.5 m behind, closing at 5 m/s: margin
+        // 1 + 0.5 + 25/6 = 5.67 m against a box gap of 3 m: held; 0.2 s puts it at −2, 12 m
+        // behind, a gap of 7.5 m: there.
+        let cars = [Car::at(0.0, 0.0, 10.0), Car::at(-20.0, 0.0, 15.0)];
+        let scene = compile(&straight_road(&cars, 5.5));
+        let w = |z: &Perturbation| World::new(SimConfig::default(), &apply(&scene, z).unwrap());
+        assert!(w(&Perturbation::ZERO).present[1]);
+        assert!(!w(&delayed(-1.0)).present[1]);
+        assert!(!w(&delayed(-0.5)).present[1]);
+        assert!(w(&delayed(-0.2)).present[1]);
+        let off = SimConfig { spawn_clearance_m: 0.0, spawn_headway_s: 0.0, ..SimConfig::default() };
+        let (k, _) = first_present(&cars, &delayed(-1.0), off);
+        assert_eq!(k, Some(5));
     }
 
     #[test]
