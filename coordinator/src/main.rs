@@ -749,18 +749,7 @@ fn run_eval(
     run_eval_to(policy, scenes, episodes, out, sample, sim, false)
 }
 
-/// [`run_eval`] without the table on stdout (the JSON report is written all the same).
-fn run_eval_quiet(
-    policy: &Path,
-    scenes: &str,
-    episodes: usize,
-    out: &Path,
-    sample: Option<u64>,
-    sim: &EvalSim<'_>,
-) -> Result<()> {
-    run_eval_to(policy, scenes, episodes, out, sample, sim, true)
-}
-
+/// [`run_eval`], with the table on stdout unless `quiet` (the JSON report is written either way).
 fn run_eval_to(
     policy: &Path,
     scenes: &str,

@@ -67,7 +67,7 @@ pub fn select(root: &Path, cfg: &RunConfig) -> Result<Option<u64>> {
             Some(rep) => rep,
             None => {
                 let policy = ckpt.join(format!("policy-v{v}.safetensors"));
-                crate::run_eval_quiet(&policy, &r.select_scenes, r.select_episodes as usize, &file, None, &sim)?;
+                crate::run_eval_to(&policy, &r.select_scenes, r.select_episodes as usize, &file, None, &sim, true)?;
                 reusable(&file, &r.select_scenes, r.select_episodes)
                     .with_context(|| format!("{} does not hold the validation it was asked for", file.display()))?
             }
