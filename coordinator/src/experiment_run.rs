@@ -61,10 +61,7 @@ pub fn experiment(
     let n = cells.len();
     let done_before = cells.iter().filter(|c| c.dir(out).join("bench.json").is_file()).count();
     if report_only {
-        write_outputs(&cells, &order, out, budget, baseline)?;
-        if let Err(e) = scene_renders(&cells, out) {
-            println!("experiment: no scene renders: {e:#}");
-        }
+        finish(&cells, &order, out, budget, baseline)?;
         println!(
             "experiment: {done_before} of {n} cells finished; summary in {}, Fig. 3 in {}",
             out.join("summary.md").display(),
@@ -142,10 +139,7 @@ pub fn experiment(
         spent.push(secs);
         write_outputs(&cells, &order, out, budget, baseline)?;
     }
-    write_outputs(&cells, &order, out, budget, baseline)?;
-    if let Err(e) = scene_renders(&cells, out) {
-        println!("experiment: no scene renders: {e:#}");
-    }
+    finish(&cells, &order, out, budget, baseline)?;
     println!(
         "experiment: summary in {}, Fig. 3 in {}",
         out.join("summary.md").display(),
@@ -171,6 +165,16 @@ fn select_and_bench(tag: &str, dir: &Path) -> Result<()> {
     std::fs::copy(run.join(format!("checkpoints/policy-v{v}.safetensors")), &kept)?;
     println!("{tag}: benchmarking the selected v{v}");
     crate::run_bench(&kept, &cfg, Path::new(tpsp_sim::source::STAGE2_FILE), tpsp_sim::source::STAGE_SCENES, &sel)
+}
+
+/// The grid's outputs from the finished cells: `summary.md`, `fig3.png` and the scene renders
+/// (whose absence is reported, not an error).
+fn finish(cells: &[experiment::Cell], order: &[String], out: &Path, budget: u64, baseline: &str) -> Result<()> {
+    write_outputs(cells, order, out, budget, baseline)?;
+    if let Err(e) = scene_renders(cells, out) {
+        println!("experiment: no scene renders: {e:#}");
+    }
+    Ok(())
 }
 
 /// One entry of a run's buffer B (`buffer.jsonl`).
@@ -213,13 +217,7 @@ fn scene_renders(cells: &[experiment::Cell], out: &Path) -> Result<()> {
             picked.push(e);
         }
     }
-    let mut kept: Vec<u64> = std::fs::read_dir(run.join("checkpoints"))?
-        .filter_map(|e| {
-            let n = e.ok()?.file_name().to_string_lossy().into_owned();
-            n.strip_prefix("policy-v")?.strip_suffix(".safetensors")?.parse().ok()
-        })
-        .collect();
-    kept.sort_unstable();
+    let kept = crate::select_run::kept_versions(&run.join("checkpoints"))?;
     let dir = out.join("scenes");
     std::fs::create_dir_all(&dir)?;
     let tag = format!("{}-s{}", cell.config, cell.seed);

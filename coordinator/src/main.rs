@@ -213,6 +213,7 @@ fn run() -> Result<()> {
                 &out,
                 sample,
                 &EvalSim { traffic: &traffic, offroad_ends_episode, all_egos },
+                false,
             )
         }
         Cmd::Ladder { out, rungs, main_steps, sets } => {
@@ -638,6 +639,7 @@ async fn up(
                     &root.join("eval").join(format!("{label}{suffix}.json")),
                     sample,
                     &EvalSim::of(&cfg),
+                    false,
                 )?;
             }
         }
@@ -660,6 +662,7 @@ async fn up(
                         &root.join("eval").join(format!("{label}-real.json")),
                         None,
                         &sim,
+                        false,
                     )?;
                 }
             }
@@ -737,20 +740,9 @@ fn real_scene_dir() -> Option<PathBuf> {
     std::fs::canonicalize(tpsp_sim::source::real_scene_dir()).ok()
 }
 
-/// Run `actor eval` as a child process, its table on our stdout.
+/// Run `actor eval` as a child process, its table on our stdout unless `quiet` (the JSON
+/// report is written either way).
 fn run_eval(
-    policy: &Path,
-    scenes: &str,
-    episodes: usize,
-    out: &Path,
-    sample: Option<u64>,
-    sim: &EvalSim<'_>,
-) -> Result<()> {
-    run_eval_to(policy, scenes, episodes, out, sample, sim, false)
-}
-
-/// [`run_eval`], with the table on stdout unless `quiet` (the JSON report is written either way).
-fn run_eval_to(
     policy: &Path,
     scenes: &str,
     episodes: usize,

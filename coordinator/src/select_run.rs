@@ -10,7 +10,7 @@ use tpsp_coordinator::select::{self, Candidate, EvalJson, Selection};
 use tpsp_proto::config::RunConfig;
 
 /// The policy versions kept in `dir` (`policy-vN.safetensors`).
-fn kept_versions(dir: &Path) -> Result<Vec<u64>> {
+pub(crate) fn kept_versions(dir: &Path) -> Result<Vec<u64>> {
     let mut v = Vec::new();
     for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
         let name = e?.file_name();
@@ -67,7 +67,7 @@ pub fn select(root: &Path, cfg: &RunConfig) -> Result<Option<u64>> {
             Some(rep) => rep,
             None => {
                 let policy = ckpt.join(format!("policy-v{v}.safetensors"));
-                crate::run_eval_to(&policy, &r.select_scenes, r.select_episodes as usize, &file, None, &sim, true)?;
+                crate::run_eval(&policy, &r.select_scenes, r.select_episodes as usize, &file, None, &sim, true)?;
                 reusable(&file, &r.select_scenes, r.select_episodes)
                     .with_context(|| format!("{} does not hold the validation it was asked for", file.display()))?
             }
