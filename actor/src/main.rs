@@ -17,7 +17,7 @@ use tpsp_proto::config::RunConfig;
 use tpsp_proto::shm::ChunkPublisher;
 use tpsp_proto::telemetry;
 use tpsp_proto::v1;
-use tpsp_sim::perturb::{Perturbation, apply};
+use tpsp_sim::perturb::{Perturbation, apply, with_reachable_goal};
 use tpsp_sim::source::SceneSource;
 use tpsp_sim::vec_env::{EpisodeStart, FinishedEpisode, VecEnv};
 
@@ -202,9 +202,26 @@ fn eval(
     Ok(())
 }
 
+/// Counts of the reachable goal (`sim.reachable_goal`) over this actor's planned episodes, for
+/// its log: perturbed episodes, those whose goal moved back, and the sum of the moves (cm).
+struct ReachCounts {
+    perturbed: AtomicU64,
+    moved: AtomicU64,
+    moved_cm: AtomicU64,
+}
+
+static REACH: ReachCounts =
+    ReachCounts { perturbed: AtomicU64::new(0), moved: AtomicU64::new(0), moved_cm: AtomicU64::new(0) };
+
 /// The episode for assignment `s`: the scene as drawn (its stored z from B, if any) composed
-/// with the perturber's new z; paired when the perturber asks for it.
-fn plan_episode(source: &SceneSource, s: &v1::SceneAssignment, item: Option<&v1::PerturbItem>) -> Result<Planned> {
+/// with the perturber's new z; paired when the perturber asks for it. Both get the reachable
+/// goal of their scene where `sim.reachable_goal` asks for it.
+fn plan_episode(
+    source: &SceneSource,
+    s: &v1::SceneAssignment,
+    item: Option<&v1::PerturbItem>,
+    sim: &tpsp_sim::SimConfig,
+) -> Result<Planned> {
     let scene = source.get(s.scene_index as usize)?;
     let base = match &s.base {
         Some(b) => tpsp_proto::convert::perturbation_from_proto(b).context("the assignment's base z")?,
@@ -214,11 +231,19 @@ fn plan_episode(source: &SceneSource, s: &v1::SceneAssignment, item: Option<&v1:
         Some(z) => tpsp_proto::convert::perturbation_from_proto(z).context("the perturber's z")?,
         None => base,
     };
-    let init = apply(&scene, &z)?;
-    let pair = match item {
-        Some(i) if i.paired && i.perturbation_id != 0 => {
-            Some(PairPlan { perturbation_id: i.perturbation_id, original: apply(&scene, &base)? })
+    let init = with_reachable_goal(apply(&scene, &z)?, sim);
+    if !z.is_zero() {
+        REACH.perturbed.fetch_add(1, Ordering::Relaxed);
+        if init.goal_moved_m > 0.0 {
+            REACH.moved.fetch_add(1, Ordering::Relaxed);
+            REACH.moved_cm.fetch_add((init.goal_moved_m * 100.0) as u64, Ordering::Relaxed);
         }
+    }
+    let pair = match item {
+        Some(i) if i.paired && i.perturbation_id != 0 => Some(PairPlan {
+            perturbation_id: i.perturbation_id,
+            original: with_reachable_goal(apply(&scene, &base)?, sim),
+        }),
         _ => None,
     };
     Ok(Planned { start: EpisodeStart::new(init, s.seed), pair })
@@ -353,6 +378,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                 });
                 // Scene prefetch: keeps the sim loop's queue full, loading scenes here.
                 let mut sc = client.clone();
+                let sim_cfg = cfg.sim;
                 while !stop.load(Ordering::SeqCst) {
                     let policy_version = cur_version.load(Ordering::SeqCst);
                     let reply = sc
@@ -382,7 +408,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                     let mut answers = items.into_iter().flatten();
                     for (s, drawn) in scenes.into_iter().zip(as_drawn) {
                         let item = if drawn { None } else { answers.next() };
-                        match plan_episode(&source, &s, item.as_ref()) {
+                        match plan_episode(&source, &s, item.as_ref(), &sim_cfg) {
                             Ok(planned) => {
                                 // Waits while the queue is full.
                                 if scene_tx.send((planned, s.scene_id)).await.is_err() {
@@ -522,6 +548,11 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                 pairs_started = collector.pair_counts.started,
                 pairs_skipped = collector.pair_counts.skipped,
                 shadow_steps = collector.pair_counts.shadow_steps,
+                perturbed_episodes = REACH.perturbed.load(Ordering::Relaxed),
+                goals_moved = REACH.moved.load(Ordering::Relaxed),
+                goal_moved_mean_m = REACH.moved_cm.load(Ordering::Relaxed) as f64
+                    / 100.0
+                    / REACH.moved.load(Ordering::Relaxed).max(1) as f64,
                 "chunks published"
             );
         }

@@ -146,15 +146,20 @@ pub struct RewardConfig {
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        RewardConfig {
-            collision: -3.5,
-            off_road: -0.75,
-            goal: 0.5,
-            goal_progress: 0.0,
-            ttc_violation: 0.0,
-            per_step: 0.0,
-        }
+        RewardConfig::DEFAULT
     }
+}
+
+impl RewardConfig {
+    /// The defaults, as a constant.
+    pub const DEFAULT: RewardConfig = RewardConfig {
+        collision: -3.5,
+        off_road: -0.75,
+        goal: 0.5,
+        goal_progress: 0.0,
+        ttc_violation: 0.0,
+        per_step: 0.0,
+    };
 }
 
 /// Simulator configuration.
@@ -193,22 +198,34 @@ pub struct SimConfig {
     pub spawn_clearance_m: f32,
     /// See `spawn_clearance_m` (default 2 s).
     pub spawn_headway_s: f32,
+    /// The reachable goal (*ours*; default false; `perturb::reachable_goal`): in a training
+    /// episode on a perturbed scene whose goal an IDM reference driver on the ego's logged path
+    /// reaches as logged but not under the perturbation (it is held back by slowed objects),
+    /// the goal moves back to where that driver is 1 s before the end. Evaluation and the
+    /// two-stage benchmark keep the scene's goal. Unperturbed scenes never change.
+    pub reachable_goal: bool,
 }
 
 impl Default for SimConfig {
     fn default() -> Self {
-        SimConfig {
-            control: Control::Sdc,
-            obs: ObsLayout::DEFAULT,
-            collision_box_scale: 1.0,
-            goal_radius_m: crate::world::GOAL_RADIUS_M,
-            traffic: Traffic::Log,
-            offroad_ends_episode: false,
-            reward: RewardConfig::default(),
-            spawn_clearance_m: ObsLayout::RADIUS_M,
-            spawn_headway_s: 2.0,
-        }
+        SimConfig::DEFAULT
     }
+}
+
+impl SimConfig {
+    /// The defaults, as a constant.
+    pub const DEFAULT: SimConfig = SimConfig {
+        control: Control::Sdc,
+        obs: ObsLayout::DEFAULT,
+        collision_box_scale: 1.0,
+        goal_radius_m: crate::world::GOAL_RADIUS_M,
+        traffic: Traffic::Log,
+        offroad_ends_episode: false,
+        reward: RewardConfig::DEFAULT,
+        spawn_clearance_m: ObsLayout::RADIUS_M,
+        spawn_headway_s: 2.0,
+        reachable_goal: false,
+    };
 }
 
 /// An invalid configuration; lists every problem found.

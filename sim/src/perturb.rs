@@ -280,6 +280,12 @@ pub struct EpisodeInit {
     pub requested: Perturbation,
     pub ego: EgoStart,
     pub adjustment: EgoAdjustment,
+    /// The ego's goal for this episode: the scene's, or the reachable goal of a perturbed scene
+    /// ([`reachable_goal`]).
+    pub ego_goal: [f32; 2],
+    /// How far [`reachable_goal`] moved the goal back along the ego's logged path (m; 0 when
+    /// the scene's goal stands).
+    pub goal_moved_m: f32,
 }
 
 fn ego_start(scene: &Scene, ego: &EgoPerturbation) -> EgoStart {
@@ -356,9 +362,111 @@ fn start_overlaps(scene: &Scene, p: &Perturbation, start: &EgoStart) -> bool {
     crate::world::collision::touches_edge(&scene.map, &ego)
 }
 
+/// The reachable goal (*ours*): the goal is moved back to where the reference driver is this
+/// many steps (1 s) before the episode's end, the same slack a generated goal leaves the log
+/// ([`crate::generate::GOAL_LEAD_STEPS`]).
+pub const REACH_LEAD_STEPS: usize = crate::generate::GOAL_LEAD_STEPS;
+/// A reachable goal closer than this to the ego's logged start (along its path) is no goal:
+/// the scene's goal stands.
+pub const MIN_REACH_M: f32 = 5.0;
+
+/// What the IDM reference driver did in a scene.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReferenceDrive {
+    /// It entered the goal radius.
+    pub reached: bool,
+    /// It collided (with anything).
+    pub collided: bool,
+    /// Its position on the ego's logged path (log steps) [`REACH_LEAD_STEPS`] before the
+    /// episode's end, or where it stopped.
+    pub tau_lead: f32,
+}
+
+/// Drive the scene under the object part of `z` with the IDM reference driver: the ego on its
+/// logged start, following its logged path with reactive traffic's IDM (`World::idm_ego`),
+/// every other object reactive (the spawn gate and goal radius of `cfg`).
+pub fn reference_drive(scene: &Arc<Scene>, z: &Perturbation, cfg: &crate::SimConfig) -> ReferenceDrive {
+    let o = &scene.objects;
+    reference_drive_to(scene, z, [o.goal_x[scene.sdc_idx], o.goal_y[scene.sdc_idx]], cfg)
+}
+
+/// [`reference_drive`] towards `goal`.
+pub fn reference_drive_to(
+    scene: &Arc<Scene>,
+    z: &Perturbation,
+    goal: [f32; 2],
+    cfg: &crate::SimConfig,
+) -> ReferenceDrive {
+    let objects = Perturbation { ego: EgoPerturbation::default(), ..*z };
+    let init = EpisodeInit {
+        scene: Arc::clone(scene),
+        perturbation: objects,
+        requested: objects,
+        ego: ego_start(scene, &EgoPerturbation::default()),
+        adjustment: EgoAdjustment::default(),
+        ego_goal: goal,
+        goal_moved_m: 0.0,
+    };
+    let cfg = crate::SimConfig { traffic: crate::Traffic::Reactive, control: crate::Control::Sdc, ..*cfg };
+    let mut w = crate::world::World::new(cfg, &init);
+    w.idm_ego = true;
+    let lead_step = crate::world::EPISODE_STEPS - REACH_LEAD_STEPS;
+    let mut out = ReferenceDrive { reached: false, collided: false, tau_lead: w.idm_ego_tau() };
+    while !w.is_over() {
+        w.step(&[0]);
+        out.reached |= w.events[0].goal;
+        out.collided |= w.events[0].collided_with.is_some();
+        if w.step_idx <= lead_step && !w.done[0] {
+            out.tau_lead = w.idm_ego_tau();
+        }
+    }
+    out
+}
+
+/// The reachable goal of a perturbed scene (*ours*). A perturbation that slows the objects
+/// ahead of the ego can leave its goal out of reach of any driver that keeps its distance:
+/// then no goal reward is to be had in the scene, and a policy trained on many such scenes
+/// learns that pace does not pay. So: where the IDM reference driver ([`reference_drive`])
+/// reaches the goal in the scene as logged but, under z's object part, neither reaches it nor
+/// collides, the goal moves back along the ego's logged path to where that driver is
+/// [`REACH_LEAD_STEPS`] before the end (unless that is within [`MIN_REACH_M`] of the start).
+/// Returns the goal and how far it moved (m). The scene's goal otherwise, and always for z
+/// without object changes.
+pub fn reachable_goal(scene: &Arc<Scene>, z: &Perturbation, cfg: &crate::SimConfig) -> ([f32; 2], f32) {
+    let o = &scene.objects;
+    let ego = scene.sdc_idx;
+    let goal = [o.goal_x[ego], o.goal_y[ego]];
+    if z.objects().iter().all(|p| p.dv == 0.0 && p.dt_s == 0.0) {
+        return (goal, 0.0);
+    }
+    let per = reference_drive(scene, z, cfg);
+    if per.reached || per.collided || !reference_drive(scene, &Perturbation::ZERO, cfg).reached {
+        return (goal, 0.0);
+    }
+    let Some(s) = crate::world::replay::log_at(o, ego, per.tau_lead, 1.0) else { return (goal, 0.0) };
+    let i0 = ObjectLogs::at(ego, EPISODE_START_STEP);
+    let from_start = ((s.x - o.x[i0]).powi(2) + (s.y - o.y[i0]).powi(2)).sqrt();
+    if from_start < MIN_REACH_M {
+        return (goal, 0.0);
+    }
+    let moved = ((s.x - goal[0]).powi(2) + (s.y - goal[1]).powi(2)).sqrt();
+    ([s.x, s.y], moved)
+}
+
+/// `init` with the ego's goal moved to the [`reachable_goal`] of its perturbed scene, when
+/// `cfg.reachable_goal` is set (training episodes; evaluation and the benchmark keep the
+/// scene's goal).
+pub fn with_reachable_goal(mut init: EpisodeInit, cfg: &crate::SimConfig) -> EpisodeInit {
+    if cfg.reachable_goal {
+        (init.ego_goal, init.goal_moved_m) = reachable_goal(&init.scene, &init.perturbation, cfg);
+    }
+    init
+}
+
 /// Apply z to a scene. An ego start that overlaps an object or a road edge, or leaves the ego
 /// too little room to stop for an object ([`start_conflict`]), is halved up to
-/// [`MAX_EGO_HALVINGS`] times, then dropped; the result says so.
+/// [`MAX_EGO_HALVINGS`] times, then dropped; the result says so. The ego's goal is the
+/// scene's ([`with_reachable_goal`] may move it).
 pub fn apply(scene: &Arc<Scene>, z: &Perturbation) -> Result<EpisodeInit, PerturbError> {
     let n = scene.objects.num_objects;
     for (idx, o) in z.objects().iter().enumerate() {
@@ -382,7 +490,17 @@ pub fn apply(scene: &Arc<Scene>, z: &Perturbation) -> Result<EpisodeInit, Pertur
             start = ego_start(scene, &applied.ego);
         }
     }
-    Ok(EpisodeInit { scene: Arc::clone(scene), perturbation: applied, requested: *z, ego: start, adjustment })
+    let o = &scene.objects;
+    let ego_goal = [o.goal_x[scene.sdc_idx], o.goal_y[scene.sdc_idx]];
+    Ok(EpisodeInit {
+        scene: Arc::clone(scene),
+        perturbation: applied,
+        requested: *z,
+        ego: start,
+        adjustment,
+        ego_goal,
+        goal_moved_m: 0.0,
+    })
 }
 
 #[cfg(test)]
@@ -497,6 +615,72 @@ mod tests {
         let ego = EgoPerturbation { ds_m: 0.2, ..Default::default() };
         let init = apply(&scene, &Perturbation::new(&[], ego).unwrap()).unwrap();
         assert_eq!(init.adjustment, EgoAdjustment::default());
+    }
+
+    const RG: SimConfig = SimConfig { reachable_goal: true, ..SimConfig::DEFAULT };
+
+    /// Ego at x = 10 (log step 10) at 10 m/s with its goal at x = 90 (the log's end); a lead
+    /// 30 m ahead at 10 m/s.
+    fn slowed_lead(dv: f32) -> (Arc<Scene>, Perturbation) {
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(30.0, 0.0, 10.0)], 5.5));
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv, dt_s: 0.0 }], EgoPerturbation::default()).unwrap();
+        (scene, z)
+    }
+
+    #[test]
+    fn the_reference_driver_with_nothing_in_the_way_is_the_log() {
+        let (scene, _) = slowed_lead(0.0);
+        let d = reference_drive(&scene, &Perturbation::ZERO, &RG);
+        assert!(d.reached && !d.collided, "{d:?}");
+        // 1 s before the end (episode step 70) the log is at log step 80.
+        assert!((d.tau_lead - 80.0).abs() < 1e-3, "{d:?}");
+        let init = with_reachable_goal(apply(&scene, &Perturbation::ZERO).unwrap(), &RG);
+        assert_eq!((init.ego_goal, init.goal_moved_m), (scene_goal(&scene), 0.0));
+    }
+
+    /// The ego's goal in the scene, and a point's x in the test's coordinates (the scene is
+    /// centred; the ego starts at x = 10).
+    fn scene_goal(scene: &Scene) -> [f32; 2] {
+        [scene.objects.goal_x[scene.sdc_idx], scene.objects.goal_y[scene.sdc_idx]]
+    }
+    fn raw_x(init: &EpisodeInit, x: f32) -> f32 {
+        x - init.ego.x + 10.0
+    }
+
+    #[test]
+    fn a_goal_behind_a_slowed_lead_moves_back_to_where_the_reference_driver_gets() {
+        // The lead slowed to 5 m/s is at x = 40 + 5t. The IDM driver settles behind it at the
+        // equilibrium gap s* = s₀ + v·T = 2 + 5·1 = 7 m (bumpers), so 7 s in (1 s before the
+        // end) its centre is near 40 + 35 − 4.5 − 7 = 63.5 m: 80 m of route cannot be driven
+        // in 8 s at 5 m/s, and the goal moves back to about there.
+        let (scene, z) = slowed_lead(-0.5);
+        // Only where the config asks for it.
+        assert_eq!(with_reachable_goal(apply(&scene, &z).unwrap(), &SimConfig::default()).goal_moved_m, 0.0);
+        let init = with_reachable_goal(apply(&scene, &z).unwrap(), &RG);
+        let (gx, gy) = (raw_x(&init, init.ego_goal[0]), init.ego_goal[1] - scene_goal(&scene)[1]);
+        assert!((60.0..67.0).contains(&gx) && gy.abs() < 1e-4, "goal {gx} {gy}");
+        assert!((init.goal_moved_m - (90.0 - gx)).abs() < 1e-3, "{}", init.goal_moved_m);
+        // The reference driver reaches the moved goal, with the slack the log had.
+        let d = reference_drive_to(&scene, &z, init.ego_goal, &RG);
+        assert!(d.reached && !d.collided, "{d:?}");
+        // The episode's world pays and ends on the moved goal.
+        let w = World::new(SimConfig::default(), &init);
+        assert_eq!(w.goal[0], init.ego_goal);
+    }
+
+    #[test]
+    fn goals_that_stay_reachable_do_not_move() {
+        // A lead sped up, or slowed by 5% (it then covers 76 m in 8 s; the log's slack is 1 s),
+        // leaves the goal where it is; so does a perturbation of the ego alone.
+        for dv in [0.3, -0.05] {
+            let (scene, z) = slowed_lead(dv);
+            let init = with_reachable_goal(apply(&scene, &z).unwrap(), &RG);
+            assert_eq!((init.ego_goal, init.goal_moved_m), (scene_goal(&scene), 0.0), "dv {dv}");
+        }
+        let (scene, _) = slowed_lead(0.0);
+        let ego = EgoPerturbation { dv_mps: 2.0, ..Default::default() };
+        let init = with_reachable_goal(apply(&scene, &Perturbation::new(&[], ego).unwrap()).unwrap(), &RG);
+        assert_eq!(init.goal_moved_m, 0.0);
     }
 
     #[test]

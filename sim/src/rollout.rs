@@ -59,6 +59,9 @@ pub struct RolloutLog {
     pub seed: u64,
     pub perturbation: Perturbation,
     pub adjustment: EgoAdjustment,
+    /// The ego's goal (centred coordinates) and how far the reachable goal moved it back (m).
+    pub goal: [f32; 2],
+    pub goal_moved_m: f32,
     pub start: ObjectStateLog,
     pub steps: Vec<StepLog>,
     /// The c_t series, one per step.
@@ -119,6 +122,8 @@ pub fn run_rollout(cfg: SimConfig, init: &EpisodeInit, policy: PolicyKind, seed:
         seed,
         perturbation: init.perturbation,
         adjustment: init.adjustment,
+        goal: init.ego_goal,
+        goal_moved_m: init.goal_moved_m,
         start,
         truncated: w.truncated(),
         ego_return: w.episode_return[0],

@@ -83,6 +83,12 @@ pub struct World {
     /// Agents that replay their own log instead of acting (the "expert" policy). Cleared by
     /// `reset`; set it after reset.
     pub expert: Vec<bool>,
+    /// The ego (agent 0) is driven along its logged path by IDM, as reactive traffic is
+    /// ([`super::traffic`]), instead of by its action: the reference driver of the reachable
+    /// goal (`perturb::reachable_goal`). Kept across `reset`.
+    pub idm_ego: bool,
+    /// Per agent: its goal (the ego's from the episode's init, which may have moved it).
+    pub goal: Vec<[f32; 2]>,
     pub done: Vec<bool>,
     pub events: Vec<StepEvents>,
     pub reward: Vec<f32>,
@@ -124,6 +130,8 @@ impl World {
             traffic_held: Vec::new(),
             agents: Vec::new(),
             expert: Vec::new(),
+            idm_ego: false,
+            goal: Vec::new(),
             done: Vec::new(),
             events: Vec::new(),
             reward: Vec::new(),
@@ -308,8 +316,13 @@ impl World {
         for c in &mut self.lane_cache {
             c.invalidate();
         }
+        self.goal.clear();
         for a in 0..na {
-            let d = self.goal_distance(self.agents[a] as usize);
+            let j = self.agents[a] as usize;
+            self.goal.push(if a == 0 { init.ego_goal } else { [o.goal_x[j], o.goal_y[j]] });
+        }
+        for a in 0..na {
+            let d = self.goal_distance(a);
             self.goal_dist.push(d);
             self.goal_dist0.push(d.max(GOAL_PROGRESS_MIN_SCALE_M));
         }
@@ -328,11 +341,11 @@ impl World {
         }
     }
 
-    /// Distance from object `j` to its goal.
+    /// Distance from agent `a` to its goal.
     #[inline]
-    fn goal_distance(&self, j: usize) -> f32 {
-        let o = &self.scene.objects;
-        let (dx, dy) = (o.goal_x[j] - self.x[j], o.goal_y[j] - self.y[j]);
+    fn goal_distance(&self, a: usize) -> f32 {
+        let j = self.agents[a] as usize;
+        let (dx, dy) = (self.goal[a][0] - self.x[j], self.goal[a][1] - self.y[j]);
         (dx * dx + dy * dy).sqrt()
     }
 
@@ -521,8 +534,11 @@ impl World {
     pub fn advance(&mut self, actions: &[u16]) {
         // Borrow the scene through its field (no Arc clone: its refcount is shared by every
         // env on the scene and would bounce between cores).
-        let o = &self.scene.objects;
         let k = self.step_idx + 1;
+        if self.idm_ego && !self.done[0] {
+            self.advance_idm_ego(self.agents[0] as usize, k);
+        }
+        let o = &self.scene.objects;
         // 1. Controlled agents.
         for a in 0..self.agents.len() {
             self.reward[a] = 0.0;
@@ -531,6 +547,9 @@ impl World {
                 continue;
             }
             let j = self.agents[a] as usize;
+            if a == 0 && self.idm_ego {
+                continue;
+            }
             if self.expert[a] {
                 // The expert replays the agent's own unperturbed log.
                 match replay(o, j, k, 0.0, 0.0) {
@@ -569,6 +588,54 @@ impl World {
             Traffic::Reactive => self.advance_reactive(k),
         }
         self.step_idx = k;
+    }
+
+    /// The IDM ego ([`World::idm_ego`]) to episode step `k`: it tracks its log's speed along its
+    /// logged path and brakes for whatever is ahead, exactly as a reactive object on its logged
+    /// clock does (the state at k − 1 decides), never running ahead of its log.
+    fn advance_idm_ego(&mut self, j: usize, k: usize) {
+        let o = &self.scene.objects;
+        let lead = nearest_leader(
+            &Bodies {
+                x: &self.x,
+                y: &self.y,
+                heading: &self.heading,
+                vx: &self.vx,
+                vy: &self.vy,
+                present: &self.present,
+                length: &o.length,
+                width: &o.width,
+            },
+            j,
+        );
+        let v0 = match replay(o, j, k, 0.0, 0.0) {
+            Some(s) => (s.vx * s.vx + s.vy * s.vy).sqrt(),
+            None => 0.0,
+        };
+        let v = self.traffic_v[j];
+        let (a, _) = reactive_accel(v, v0, lead, DT_S);
+        let v1 = (v + a * DT_S).max(0.0);
+        let v_mid = if v + a * DT_S >= 0.0 { 0.5 * (v + v1) } else { 0.5 * v * (v / -a) / DT_S };
+        let adv = advance_along_log(o, j, self.traffic_tau[j], v_mid * DT_S, warped_log_step(k, 0.0, 0.0));
+        match if adv.ended { None } else { log_at(o, j, adv.tau, 1.0) } {
+            Some(s) => {
+                let (sn, cs) = s.heading.sin_cos();
+                self.x[j] = s.x;
+                self.y[j] = s.y;
+                self.heading[j] = s.heading;
+                self.speed[j] = v1;
+                self.vx[j] = v1 * cs;
+                self.vy[j] = v1 * sn;
+                self.traffic_tau[j] = adv.tau;
+                self.traffic_v[j] = v1;
+            }
+            None => self.done[0] = true,
+        }
+    }
+
+    /// The IDM ego's position τ on its logged path (log steps); meaningful with [`World::idm_ego`].
+    pub fn idm_ego_tau(&self) -> f32 {
+        self.traffic_tau[self.agents[0] as usize]
     }
 
     /// Reactive traffic to episode step `k` ([`super::traffic`]): every object's acceleration
@@ -707,7 +774,7 @@ impl World {
                 || (self.was_off_road[a]
                     && outside_drivable_cached(&scene.map, [self.x[j], self.y[j]], &mut self.lane_cache[a]));
             self.was_off_road[a] = off_road;
-            let (gx, gy) = (o.goal_x[j] - self.x[j], o.goal_y[j] - self.y[j]);
+            let (gx, gy) = (self.goal[a][0] - self.x[j], self.goal[a][1] - self.y[j]);
             let goal = hit.is_none() && gx * gx + gy * gy < self.cfg.goal_radius_m * self.cfg.goal_radius_m;
             let mut r = rw.per_step;
             if hit.is_some() {

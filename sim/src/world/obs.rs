@@ -332,7 +332,7 @@ pub fn write_obs(w: &World, a: usize, layout: &ObsLayout, out: &mut [f32], scrat
     // World → ego frame.
     let to_ego = |dx: f32, dy: f32| (dx * cs_h + dy * sn, -dx * sn + dy * cs_h);
 
-    let (gx, gy) = to_ego(o.goal_x[j] - px, o.goal_y[j] - py);
+    let (gx, gy) = to_ego(w.goal[a][0] - px, w.goal[a][1] - py);
     const INV_SPEED: f32 = 1.0 / SPEED_NORM;
     const INV_LENGTH: f32 = 1.0 / LENGTH_NORM;
     const INV_WIDTH: f32 = 1.0 / WIDTH_NORM;
