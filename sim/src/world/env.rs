@@ -612,24 +612,9 @@ impl World {
             Some(s) => (s.vx * s.vx + s.vy * s.vy).sqrt(),
             None => 0.0,
         };
-        let v = self.traffic_v[j];
-        let (a, _) = reactive_accel(v, v0, lead, DT_S);
-        let v1 = (v + a * DT_S).max(0.0);
-        let v_mid = if v + a * DT_S >= 0.0 { 0.5 * (v + v1) } else { 0.5 * v * (v / -a) / DT_S };
-        let adv = advance_along_log(o, j, self.traffic_tau[j], v_mid * DT_S, warped_log_step(k, 0.0, 0.0));
-        match if adv.ended { None } else { log_at(o, j, adv.tau, 1.0) } {
-            Some(s) => {
-                let (sn, cs) = s.heading.sin_cos();
-                self.x[j] = s.x;
-                self.y[j] = s.y;
-                self.heading[j] = s.heading;
-                self.speed[j] = v1;
-                self.vx[j] = v1 * cs;
-                self.vy[j] = v1 * sn;
-                self.traffic_tau[j] = adv.tau;
-                self.traffic_v[j] = v1;
-            }
-            None => self.done[0] = true,
+        let (a, _) = reactive_accel(self.traffic_v[j], v0, lead, DT_S);
+        if !self.move_along_log(j, a, warped_log_step(k, 0.0, 0.0)) {
+            self.done[0] = true;
         }
     }
 
@@ -700,31 +685,34 @@ impl World {
                 }
                 continue;
             }
-            let v = self.traffic_v[j];
-            let a = self.traffic_acc[j];
-            let v1 = (v + a * DT_S).max(0.0);
-            // Mean speed over the step, integrated only up to a stop.
-            let v_mid = if v + a * DT_S >= 0.0 { 0.5 * (v + v1) } else { 0.5 * v * (v / -a) / DT_S };
-            let adv = advance_along_log(&self.scene.objects, j, self.traffic_tau[j], v_mid * DT_S, tau_nom);
-            let state = if adv.ended { None } else { log_at(&self.scene.objects, j, adv.tau, 1.0) };
-            match state {
-                Some(s) => {
-                    let (sn, cs) = s.heading.sin_cos();
-                    self.x[j] = s.x;
-                    self.y[j] = s.y;
-                    self.heading[j] = s.heading;
-                    self.speed[j] = v1;
-                    self.vx[j] = v1 * cs;
-                    self.vy[j] = v1 * sn;
-                    self.traffic_tau[j] = adv.tau;
-                    self.traffic_v[j] = v1;
-                }
-                None => {
-                    self.present[j] = false;
-                    self.traffic_live[j] = false;
-                }
+            if !self.move_along_log(j, self.traffic_acc[j], tau_nom) {
+                self.present[j] = false;
+                self.traffic_live[j] = false;
             }
         }
+    }
+
+    /// Move object `j` along its logged path for one step at acceleration `a` from its speed
+    /// `traffic_v`, never past log position `tau_nom`. False when its path ended (it is left
+    /// where it was).
+    fn move_along_log(&mut self, j: usize, a: f32, tau_nom: f32) -> bool {
+        let v = self.traffic_v[j];
+        let v1 = (v + a * DT_S).max(0.0);
+        // Mean speed over the step, integrated only up to a stop.
+        let v_mid = if v + a * DT_S >= 0.0 { 0.5 * (v + v1) } else { 0.5 * v * (v / -a) / DT_S };
+        let adv = advance_along_log(&self.scene.objects, j, self.traffic_tau[j], v_mid * DT_S, tau_nom);
+        let state = if adv.ended { None } else { log_at(&self.scene.objects, j, adv.tau, 1.0) };
+        let Some(s) = state else { return false };
+        let (sn, cs) = s.heading.sin_cos();
+        self.x[j] = s.x;
+        self.y[j] = s.y;
+        self.heading[j] = s.heading;
+        self.speed[j] = v1;
+        self.vx[j] = v1 * cs;
+        self.vy[j] = v1 * sn;
+        self.traffic_tau[j] = adv.tau;
+        self.traffic_v[j] = v1;
+        true
     }
 
     /// Phase 2 of a step: collisions (grid broadphase + parry2d), off-road, goal, reward, and
