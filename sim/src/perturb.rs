@@ -386,8 +386,13 @@ pub struct ReferenceDrive {
 /// logged start, following its logged path with reactive traffic's IDM (`World::idm_ego`),
 /// every other object reactive (the spawn gate and goal radius of `cfg`).
 pub fn reference_drive(scene: &Arc<Scene>, z: &Perturbation, cfg: &crate::SimConfig) -> ReferenceDrive {
+    reference_drive_to(scene, z, scene_goal(scene), cfg)
+}
+
+/// The ego's goal as the scene gives it.
+fn scene_goal(scene: &Scene) -> [f32; 2] {
     let o = &scene.objects;
-    reference_drive_to(scene, z, [o.goal_x[scene.sdc_idx], o.goal_y[scene.sdc_idx]], cfg)
+    [o.goal_x[scene.sdc_idx], o.goal_y[scene.sdc_idx]]
 }
 
 /// [`reference_drive`] towards `goal`.
@@ -435,7 +440,7 @@ pub fn reference_drive_to(
 pub fn reachable_goal(scene: &Arc<Scene>, z: &Perturbation, cfg: &crate::SimConfig) -> ([f32; 2], f32) {
     let o = &scene.objects;
     let ego = scene.sdc_idx;
-    let goal = [o.goal_x[ego], o.goal_y[ego]];
+    let goal = scene_goal(scene);
     if z.objects().iter().all(|p| p.dv == 0.0 && p.dt_s == 0.0) {
         return (goal, 0.0);
     }
@@ -490,15 +495,13 @@ pub fn apply(scene: &Arc<Scene>, z: &Perturbation) -> Result<EpisodeInit, Pertur
             start = ego_start(scene, &applied.ego);
         }
     }
-    let o = &scene.objects;
-    let ego_goal = [o.goal_x[scene.sdc_idx], o.goal_y[scene.sdc_idx]];
     Ok(EpisodeInit {
         scene: Arc::clone(scene),
         perturbation: applied,
         requested: *z,
         ego: start,
         adjustment,
-        ego_goal,
+        ego_goal: scene_goal(scene),
         goal_moved_m: 0.0,
     })
 }
@@ -638,11 +641,7 @@ mod tests {
         assert_eq!((init.ego_goal, init.goal_moved_m), (scene_goal(&scene), 0.0));
     }
 
-    /// The ego's goal in the scene, and a point's x in the test's coordinates (the scene is
-    /// centred; the ego starts at x = 10).
-    fn scene_goal(scene: &Scene) -> [f32; 2] {
-        [scene.objects.goal_x[scene.sdc_idx], scene.objects.goal_y[scene.sdc_idx]]
-    }
+    /// A point's x in the test's coordinates (the scene is centred; the ego starts at x = 10).
     fn raw_x(init: &EpisodeInit, x: f32) -> f32 {
         x - init.ego.x + 10.0
     }
