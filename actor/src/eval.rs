@@ -5,13 +5,14 @@
 use serde::Serialize;
 use tpsp_policy::Policy;
 use tpsp_sim::SimConfig;
-use tpsp_sim::metrics::CollisionKind;
 use tpsp_sim::metrics::interval::{Interval, interval};
+use tpsp_sim::metrics::{CollisionKind, MetricsTracker};
 use tpsp_sim::perturb::{EpisodeInit, Perturbation, apply};
 use tpsp_sim::rng::Rng;
 use tpsp_sim::source::SceneSource;
 use tpsp_sim::threat::ThreatConfig;
 use tpsp_sim::vec_env::{EpisodeStart, FinishedEpisode, VecEnv};
+use tpsp_sim::world::World;
 
 /// One evaluated episode.
 #[derive(Clone, Debug, Serialize)]
@@ -40,8 +41,11 @@ pub struct EvalEpisode {
 #[derive(Clone, Debug, Serialize)]
 pub struct EvalReport {
     pub policy_version: u64,
+    /// The reference driver evaluated instead of a policy (`log` | `idm`), if one was.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub driver: Option<String>,
     pub scenes: String,
-    /// `greedy`, or `sampled (seed N)`.
+    /// `greedy`, `sampled (seed N)`, or `the log/idm reference driver's`.
     pub actions: String,
     pub episodes: usize,
     pub nc: f64,
@@ -101,10 +105,15 @@ impl EvalIntervals {
 impl EvalReport {
     /// A small fixed-width table.
     pub fn table(&self) -> String {
-        let mut s = format!(
-            "evaluation of policy v{} on {} ({} episodes, {} actions)\n",
-            self.policy_version, self.scenes, self.episodes, self.actions
-        );
+        let mut s = match &self.driver {
+            Some(d) => {
+                format!("evaluation of the {d} reference driver on {} ({} episodes)\n", self.scenes, self.episodes)
+            }
+            None => format!(
+                "evaluation of policy v{} on {} ({} episodes, {} actions)\n",
+                self.policy_version, self.scenes, self.episodes, self.actions
+            ),
+        };
         s.push_str("  NC      DAC     TTC     EP      goal    collision  off-road  return\n");
         s.push_str(&format!(
             "  {:<7.1} {:<7.1} {:<7.1} {:<7.1} {:<7.1} {:<10.1} {:<9.1} {:.3}\n",
@@ -143,6 +152,18 @@ pub fn evaluate(
     sample: Option<u64>,
     all_egos: bool,
 ) -> anyhow::Result<EvalReport> {
+    let starts = eval_starts(source, spec, episodes, all_egos)?;
+    evaluate_starts(policy, policy_version, spec, starts, sim, threads, sample)
+}
+
+/// The starts [`evaluate`] runs: scenes 0..episodes of `source` (cycled if it is smaller),
+/// unperturbed; with `all_egos`, every controllable vehicle of every scene as the ego once.
+pub fn eval_starts(
+    source: &SceneSource,
+    spec: &str,
+    episodes: usize,
+    all_egos: bool,
+) -> anyhow::Result<Vec<(String, EpisodeInit)>> {
     anyhow::ensure!(episodes > 0, "--episodes must be ≥ 1");
     let mut starts = Vec::with_capacity(episodes);
     if all_egos {
@@ -162,35 +183,113 @@ pub fn evaluate(
             starts.push((source.id(idx)?, apply(&scene, &Perturbation::ZERO)?));
         }
     }
-    evaluate_starts(policy, policy_version, spec, starts, sim, threads, sample)
+    Ok(starts)
 }
 
 /// The episodes of [`rollouts`] as evaluation records.
 fn records(starts: &[(String, EpisodeInit)], finished: &[Rollout]) -> Vec<EvalEpisode> {
-    starts
+    starts.iter().zip(finished).map(|((id, _), r)| record(id, &r.episode)).collect()
+}
+
+/// One finished episode as an evaluation record.
+fn record(id: &str, f: &FinishedEpisode) -> EvalEpisode {
+    let m = f.metrics.unwrap_or_default();
+    EvalEpisode {
+        scene_id: id.to_string(),
+        episode_return: f.ego_return,
+        length: f.length,
+        goal: f.goal,
+        collided: f.collided,
+        off_road: f.off_road,
+        collision_kind: m.collision_kind,
+        at_fault: f.collided && m.at_fault,
+        collided_vru: f.collided && m.collided_vru,
+        nc: m.nc,
+        dac: m.dac,
+        ttc: m.ttc,
+        ep: m.ep,
+        km: m.km,
+    }
+}
+
+/// A reference driver in the ego's seat instead of a policy (`actor eval --driver`): the
+/// baselines that say what the benchmark asks of a driver.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Driver {
+    /// The ego's log as recorded (Waymax's "expert" / log playback); the other agents still
+    /// follow the run's traffic mode, so reactive followers brake for it.
+    Log,
+    /// The IDM driver along the ego's logged path at its logged speed, that the reachable goal
+    /// uses as its reference ([`tpsp_sim::perturb::reference_drive`]): the log where nothing is
+    /// in the way, keeping its distance where something is.
+    Idm,
+}
+
+impl Driver {
+    pub fn parse(s: &str) -> Option<Driver> {
+        match s {
+            "log" => Some(Driver::Log),
+            "idm" => Some(Driver::Idm),
+            _ => None,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Driver::Log => "log",
+            Driver::Idm => "idm",
+        }
+    }
+}
+
+/// Evaluate `driver` on `starts` as [`evaluate_starts`] evaluates a policy: the same worlds
+/// (`sim`, the ego as the only controlled agent), the same metrics and episode ends.
+pub fn evaluate_driver(
+    driver: Driver,
+    spec: &str,
+    starts: &[(String, EpisodeInit)],
+    sim: SimConfig,
+) -> anyhow::Result<EvalReport> {
+    anyhow::ensure!(!starts.is_empty(), "no episodes to run");
+    let cfg = SimConfig { control: tpsp_sim::Control::Sdc, ..sim };
+    let out = starts
         .iter()
-        .zip(finished)
-        .map(|((id, _), r)| {
-            let f = &r.episode;
-            let m = f.metrics.unwrap_or_default();
-            EvalEpisode {
-                scene_id: id.clone(),
-                episode_return: f.ego_return,
-                length: f.length,
-                goal: f.goal,
-                collided: f.collided,
-                off_road: f.off_road,
-                collision_kind: m.collision_kind,
-                at_fault: f.collided && m.at_fault,
-                collided_vru: f.collided && m.collided_vru,
-                nc: m.nc,
-                dac: m.dac,
-                ttc: m.ttc,
-                ep: m.ep,
-                km: m.km,
+        .enumerate()
+        .map(|(k, (id, init))| {
+            let mut w = World::new(cfg, init);
+            match driver {
+                Driver::Log => w.expert[0] = true,
+                Driver::Idm => w.idm_ego = true,
             }
+            let mut m = MetricsTracker::new(&w);
+            let (mut collided, mut off_road, mut goal) = (false, false, false);
+            while !w.is_over() {
+                // The action is ignored: the driver moves the ego.
+                w.step(&[0]);
+                m.observe(&w);
+                let e = w.events[0];
+                collided |= e.collided_with.is_some();
+                off_road |= e.off_road;
+                goal |= e.goal;
+            }
+            let f = FinishedEpisode {
+                env_idx: 0,
+                seed: k as u64,
+                ego_return: w.episode_return[0],
+                length: w.step_idx as u32,
+                collided,
+                off_road,
+                goal,
+                truncated: w.truncated(),
+                metrics: Some(m.finish(&w)),
+            };
+            record(id, &f)
         })
-        .collect()
+        .collect();
+    let mut r = report(0, spec, None, out);
+    r.actions = format!("the {} reference driver's", driver.as_str());
+    r.driver = Some(driver.as_str().to_string());
+    Ok(r)
 }
 
 /// One finished episode of [`rollouts`], with its threat ξ when it was asked for.
@@ -281,6 +380,7 @@ pub fn report(policy_version: u64, spec: &str, sample: Option<u64>, out: Vec<Eva
     let intervals = EvalIntervals::of(&out.iter().collect::<Vec<_>>());
     let i = &intervals;
     EvalReport {
+        driver: None,
         policy_version,
         scenes: spec.to_string(),
         actions: sample.map_or_else(|| "greedy".to_string(), |s| format!("sampled (seed {s})")),
@@ -333,5 +433,33 @@ mod tests {
         assert_ne!(outcomes(&g1), outcomes(&s1));
         assert_ne!(outcomes(&s1), outcomes(&s3));
         assert_eq!(s1.episodes, 10);
+    }
+
+    /// The two reference drivers on a straight road, by hand: with the lane clear both drive
+    /// the ego's log (10 m/s, goal 1 s before the end) to the goal with every metric at 100;
+    /// with a car stopped 40 m ahead in the lane, the log drives into it (an at-fault collision)
+    /// and the IDM driver stops behind it (no collision, no goal, TTC kept).
+    #[test]
+    fn the_log_driver_hits_a_stopped_car_and_the_idm_driver_stops_behind_it() {
+        use tpsp_sim::testkit::{Car, compile, straight_road};
+        let sim = SimConfig { traffic: tpsp_sim::Traffic::Reactive, ..SimConfig::default() };
+        let start = |cars: &[Car]| {
+            let scene = compile(&straight_road(cars, 5.5));
+            ("testkit".to_string(), apply(&scene, &Perturbation::ZERO).unwrap())
+        };
+        let clear = [start(&[Car::at(0.0, 0.0, 10.0)])];
+        for d in [Driver::Log, Driver::Idm] {
+            let r = evaluate_driver(d, "testkit", &clear, sim).unwrap();
+            assert_eq!((r.goal, r.collision, r.off_road), (100.0, 0.0, 0.0), "{d:?}");
+            assert_eq!((r.nc, r.dac, r.ttc), (100.0, 100.0, 100.0), "{d:?}");
+            assert_eq!(r.driver.as_deref(), Some(d.as_str()));
+        }
+        let blocked = [start(&[Car::at(0.0, 0.0, 10.0), Car::at(40.0, 0.0, 0.0)])];
+        let log = evaluate_driver(Driver::Log, "testkit", &blocked, sim).unwrap();
+        assert_eq!((log.goal, log.collision, log.collision_at_fault), (0.0, 100.0, 100.0));
+        let idm = evaluate_driver(Driver::Idm, "testkit", &blocked, sim).unwrap();
+        assert_eq!((idm.goal, idm.collision), (0.0, 0.0));
+        assert_eq!(idm.per_episode[0].length, tpsp_sim::world::EPISODE_STEPS as u32, "it waits to the end");
+        assert!(idm.table().starts_with("evaluation of the idm reference driver on testkit"));
     }
 }

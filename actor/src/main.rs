@@ -35,11 +35,20 @@ enum Cmd {
     /// Evaluate a policy checkpoint greedily on a scene source; prints a table, writes JSON.
     Eval {
         /// A policy snapshot (runs/<name>/checkpoints/policy-v<N>.safetensors).
+        #[arg(long, required_unless_present = "driver", conflicts_with = "driver")]
+        policy: Option<std::path::PathBuf>,
+        /// A reference driver in the ego's seat instead of a policy: log (the ego's log as
+        /// recorded) | idm (IDM along the logged path, keeping its distance; the reachable
+        /// goal's reference driver). The baselines of what the benchmark asks.
         #[arg(long)]
-        policy: std::path::PathBuf,
+        driver: Option<String>,
         /// Scene source: dir:PATH or gen:FAMILY[,…]@A..B.
+        #[arg(long, required_unless_present = "perturbed", conflicts_with = "perturbed")]
+        scenes: Option<String>,
+        /// Perturbed scenes instead of --scenes: one {"scene": "gen/FAMILY/SEED", "z": …} per
+        /// line (the stage-2 format, each scene once, z within z_max), one episode each.
         #[arg(long)]
-        scenes: String,
+        perturbed: Option<std::path::PathBuf>,
         #[arg(long, default_value_t = 100)]
         episodes: usize,
         /// Write the report as JSON here.
@@ -51,7 +60,7 @@ enum Cmd {
         #[arg(long, default_value_t = 2)]
         threads: usize,
         /// Sample actions from the policy with this seed instead of taking the most likely one.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "driver")]
         sample: Option<u64>,
         /// Background traffic: log (replay) | reactive (IDM along the logged paths).
         #[arg(long, default_value = "log")]
@@ -157,9 +166,33 @@ fn main() -> std::process::ExitCode {
     let phases = telemetry::init("info", telemetry::LogTo::Stdout);
     let result = match Cli::parse().cmd {
         Cmd::Run(args) => run(args, &phases),
-        Cmd::Eval { policy, scenes, episodes, out, obs, threads, sample, traffic, offroad_ends_episode, all_egos } => {
+        Cmd::Eval {
+            policy,
+            driver,
+            scenes,
+            perturbed,
+            episodes,
+            out,
+            obs,
+            threads,
+            sample,
+            traffic,
+            offroad_ends_episode,
+            all_egos,
+        } => {
             let sim = (traffic.as_str(), offroad_ends_episode);
-            eval(&policy, &scenes, episodes, out.as_deref(), &obs, threads, sample, sim, all_egos)
+            let what = match (scenes, perturbed) {
+                (Some(s), None) => EvalOn::Scenes { spec: s, episodes, all_egos },
+                (None, Some(p)) => EvalOn::Perturbed(p),
+                // clap enforces exactly one of the two.
+                _ => return exit(Err(anyhow::anyhow!("give exactly one of --scenes and --perturbed"))),
+            };
+            match (policy, driver) {
+                (Some(policy), None) => eval(&policy, &what, out.as_deref(), &obs, threads, sample, sim),
+                (None, Some(driver)) => eval_driver(&driver, &what, out.as_deref(), sim),
+                // clap enforces exactly one of the two.
+                _ => Err(anyhow::anyhow!("give exactly one of --policy and --driver")),
+            }
         }
         Cmd::Bench { policy, stage2, scenes, out, sim } => bench(&policy, &stage2, &scenes, out.as_deref(), &sim),
         Cmd::Stage2Search { policy, scenes, seed, population, iterations, elites, out, sim } => {
@@ -168,6 +201,10 @@ fn main() -> std::process::ExitCode {
         }
         Cmd::Render { policy, scene, z, note, out, sim } => render(&policy, &scene, &z, note.as_deref(), &out, &sim),
     };
+    exit(result)
+}
+
+fn exit(result: Result<()>) -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
@@ -178,24 +215,69 @@ fn main() -> std::process::ExitCode {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// What `actor eval` runs on.
+enum EvalOn {
+    /// The first `episodes` scenes of a source, unperturbed (or every vehicle as the ego).
+    Scenes { spec: String, episodes: usize, all_egos: bool },
+    /// The perturbed scenes of a stage-2-format file.
+    Perturbed(std::path::PathBuf),
+}
+
+impl EvalOn {
+    /// The report's scene label and the episode starts.
+    fn starts(&self) -> Result<(String, Vec<(String, tpsp_sim::perturb::EpisodeInit)>)> {
+        match self {
+            EvalOn::Scenes { spec, episodes, all_egos } => {
+                let source = SceneSource::parse(spec)?;
+                Ok((spec.clone(), tpsp_actor::eval::eval_starts(&source, spec, *episodes, *all_egos)?))
+            }
+            EvalOn::Perturbed(path) => {
+                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                let zmax = tpsp_sim::perturb::ZMax::default();
+                let entries = tpsp_actor::bench::parse_stage2(&path.display().to_string(), &text, &zmax)?;
+                let starts = entries.into_iter().map(|(e, init)| (e.scene, init)).collect();
+                Ok((format!("perturbed:{}", path.display()), starts))
+            }
+        }
+    }
+}
+
 fn eval(
     policy: &std::path::Path,
-    scenes: &str,
-    episodes: usize,
+    on: &EvalOn,
     out: Option<&std::path::Path>,
     obs: &str,
     threads: usize,
     sample: Option<u64>,
     (traffic, offroad_ends_episode): (&str, bool),
-    all_egos: bool,
 ) -> Result<()> {
     let (p, version, sim) = load_policy(policy, obs, (traffic, offroad_ends_episode))?;
-    let source = SceneSource::parse(scenes)?;
-    let report = tpsp_actor::eval::evaluate(&p, version, &source, scenes, episodes, sim, threads, sample, all_egos)?;
+    let (spec, starts) = on.starts()?;
+    let report = tpsp_actor::eval::evaluate_starts(&p, version, &spec, starts, sim, threads, sample)?;
+    write_report(&report, out)
+}
+
+/// `actor eval --driver`: a reference driver on the same starts and metrics as a policy.
+fn eval_driver(
+    driver: &str,
+    on: &EvalOn,
+    out: Option<&std::path::Path>,
+    (traffic, offroad_ends_episode): (&str, bool),
+) -> Result<()> {
+    use tpsp_actor::eval::{Driver, evaluate_driver};
+    let d = Driver::parse(driver).with_context(|| format!("unknown --driver {driver:?} (log | idm)"))?;
+    let traffic =
+        tpsp_sim::Traffic::parse(traffic).with_context(|| format!("unknown --traffic {traffic:?} (log | reactive)"))?;
+    let sim = tpsp_sim::SimConfig { traffic, offroad_ends_episode, ..Default::default() };
+    let (spec, starts) = on.starts()?;
+    let report = evaluate_driver(d, &spec, &starts, sim)?;
+    write_report(&report, out)
+}
+
+fn write_report(report: &tpsp_actor::eval::EvalReport, out: Option<&std::path::Path>) -> Result<()> {
     print!("{}", report.table());
     if let Some(path) = out {
-        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+        std::fs::write(path, serde_json::to_string_pretty(report)?)
             .with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {}", path.display());
     }

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use tpsp_policy::Policy;
 use tpsp_sim::SimConfig;
 use tpsp_sim::perturb::{EpisodeInit, Perturbation, apply};
-use tpsp_sim::render::{BoxMark, Frame, RenderOptions, Trace, render, save_png, side_by_side, with_caption};
+use tpsp_sim::render::{Frame, RenderOptions, Trace, render, save_png, side_by_side, with_caption, world_boxes};
 use tpsp_sim::scene::Scene;
 use tpsp_sim::threat::{ThreatConfig, threat};
 use tpsp_sim::vec_env::{EpisodeStart, VecEnv};
@@ -55,16 +55,7 @@ pub fn traced_rollout(
     venv.set_threat_config(threat_cfg);
     let w = venv.world(0);
     let ego = w.ego_obj();
-    let o = &w.scene.objects;
-    let boxes: Vec<BoxMark> = (0..o.num_objects)
-        .filter(|&j| w.present[j])
-        .map(|j| BoxMark {
-            obb: w.obb(j, false),
-            kind: o.kind[j],
-            is_ego: j == ego,
-            highlight: highlight.contains(&(j as u32)),
-        })
-        .collect();
+    let boxes = world_boxes(w, highlight);
     let mut paths: BTreeMap<usize, Vec<[f32; 2]>> = BTreeMap::new();
     record(venv.world(0), &mut paths);
     let (mut actions, mut logp, mut value) = (vec![0u16; 1], vec![0.0f32; 1], vec![0.0f32; 1]);

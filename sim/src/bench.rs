@@ -38,12 +38,47 @@ pub struct BenchReport {
     pub heap_pages: String,
 }
 
-/// The machine a figure was measured on: the first `model name` of `/proc/cpuinfo` and the
-/// cores this process may use, e.g. "AMD EPYC, 2 cores" ("unknown CPU" off Linux).
+/// The machine a figure was measured on: the first `model name` of `/proc/cpuinfo`, the cores
+/// this process may use and CPU 0's data caches, e.g. "AMD EPYC 7B13, 2 cores, L1d 32 KiB,
+/// L2 512 KiB, L3 32 MiB" ("unknown CPU" off Linux; no caches where sysfs has none).
 pub fn machine() -> String {
     let model = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|t| cpu_model(&t));
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!("{}, {cores} cores", model.unwrap_or_else(|| "unknown CPU".into()))
+    let mut s = format!("{}, {cores} cores", model.unwrap_or_else(|| "unknown CPU".into()));
+    for c in cpu_caches(std::path::Path::new("/sys/devices/system/cpu/cpu0/cache")) {
+        s.push_str(&format!(", {c}"));
+    }
+    s
+}
+
+/// The data and unified caches of one CPU from its sysfs folder (`index*/{level,type,size}`),
+/// by level, e.g. ["L1d 32 KiB", "L2 1 MiB", "L3 35.8 MiB"]; empty where it is absent.
+pub fn cpu_caches(dir: &std::path::Path) -> Vec<String> {
+    let read = |p: std::path::PathBuf| std::fs::read_to_string(p).ok().map(|t| t.trim().to_string());
+    let mut caches: Vec<(u32, String)> = std::fs::read_dir(dir)
+        .map(|rd| rd.filter_map(|e| e.ok()).map(|e| e.path()).collect::<Vec<_>>())
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("index")))
+        .filter_map(|p| {
+            let level: u32 = read(p.join("level"))?.parse().ok()?;
+            let kind = read(p.join("type"))?;
+            let kib: f64 = read(p.join("size"))?.strip_suffix('K')?.parse().ok()?;
+            let tag = match kind.as_str() {
+                "Data" => "d",
+                "Unified" => "",
+                _ => return None,
+            };
+            let size = if kib >= 1024.0 {
+                format!("{} MiB", (kib / 1024.0 * 10.0).round() / 10.0)
+            } else {
+                format!("{kib} KiB")
+            };
+            Some((level, format!("L{level}{tag} {size}")))
+        })
+        .collect();
+    caches.sort();
+    caches.into_iter().map(|(_, c)| c).collect()
 }
 
 /// The first `model name` value of a `/proc/cpuinfo` text.
@@ -173,6 +208,26 @@ mod machine_tests {
         let t = "processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 7B13\nprocessor\t: 1\nmodel name\t: other\n";
         assert_eq!(super::cpu_model(t).as_deref(), Some("AMD EPYC 7B13"));
         assert_eq!(super::cpu_model("processor\t: 0\n"), None);
-        assert!(super::machine().ends_with(" cores"));
+        assert!(super::machine().contains(" cores"));
+    }
+
+    #[test]
+    fn caches_come_from_sysfs_by_level_data_and_unified_only() {
+        let dir = std::env::temp_dir().join(format!("tpsp-caches-{}", std::process::id()));
+        for (i, level, kind, size) in [
+            (0, "1", "Data", "32K"),
+            (1, "1", "Instruction", "32K"),
+            (2, "2", "Unified", "1024K"),
+            (3, "3", "Unified", "36608K"),
+        ] {
+            let d = dir.join(format!("index{i}"));
+            std::fs::create_dir_all(&d).unwrap();
+            for (f, v) in [("level", level), ("type", kind), ("size", size)] {
+                std::fs::write(d.join(f), format!("{v}\n")).unwrap();
+            }
+        }
+        assert_eq!(super::cpu_caches(&dir), ["L1d 32 KiB", "L2 1 MiB", "L3 35.8 MiB"]);
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(super::cpu_caches(std::path::Path::new("/nonexistent")).is_empty());
     }
 }

@@ -336,6 +336,22 @@ pub fn save_png(p: &Pixmap, path: &Path) -> Result<(), RenderError> {
     std::fs::write(path, bytes).map_err(|source| RenderError::Io { path: path.to_path_buf(), source })
 }
 
+/// The boxes of every object present in `w` now, the ego flagged and the objects in
+/// `highlight` (scene object indices) outlined.
+pub fn world_boxes(w: &crate::world::World, highlight: &[u32]) -> Vec<BoxMark> {
+    let o = &w.scene.objects;
+    let ego = w.ego_obj();
+    (0..o.num_objects)
+        .filter(|&j| w.present[j])
+        .map(|j| BoxMark {
+            obb: w.obb(j, false),
+            kind: o.kind[j],
+            is_ego: j == ego,
+            highlight: highlight.contains(&(j as u32)),
+        })
+        .collect()
+}
+
 /// The boxes of all objects valid at log step `step` (none past the log), the ego flagged.
 pub fn log_boxes(scene: &Scene, step: usize) -> Vec<BoxMark> {
     let o = &scene.objects;

@@ -80,8 +80,17 @@ pub fn compile(file: &SceneFile) -> std::sync::Arc<crate::Scene> {
     }
 }
 
+/// The folder of the real GPUDrive scenes that tests read in place: `$TPSP_DATA_DIR`, else
+/// `shared/data/gpudrive_examples` beside the repository. Tests skip what needs it where it is
+/// absent (`.ci/run` also runs them with `TPSP_DATA_DIR` at an empty folder).
+pub fn real_data_dir() -> std::path::PathBuf {
+    std::env::var_os("TPSP_DATA_DIR").map(std::path::PathBuf::from).unwrap_or_else(|| {
+        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples")
+    })
+}
+
 /// A mix of episode starts: two hand-made scenes, with and without a perturbation, plus one
-/// real WOMD scene where `../shared/data` is present.
+/// real WOMD scene where [`real_data_dir`] holds it.
 pub fn sample_inits() -> Vec<EpisodeInit> {
     let mut v = Vec::new();
     let a = compile(&straight_road(
@@ -98,8 +107,7 @@ pub fn sample_inits() -> Vec<EpisodeInit> {
         .expect("test perturbation applies");
         v.push(apply(s, &z).expect("test perturbation applies"));
     }
-    let real = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data/gpudrive_examples/tfrecord-00000-of-01000_222.json");
+    let real = real_data_dir().join("tfrecord-00000-of-01000_222.json");
     if let Ok(s) = Scene::load(&real, Default::default()) {
         v.push(apply(&Arc::new(s), &Perturbation::ZERO).expect("test perturbation applies"));
     } else {

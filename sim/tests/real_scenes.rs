@@ -8,13 +8,11 @@ use tpsp_sim::Scene;
 use tpsp_sim::scene::{LoadOptions, SceneError, load_scene_file, parse_scene};
 
 fn data_dir() -> Option<PathBuf> {
-    let dir = std::env::var_os("TPSP_DATA_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples"));
-    if dir.is_dir() {
+    let dir = tpsp_sim::testkit::real_data_dir();
+    if !real_files(&dir).is_empty() {
         Some(dir)
     } else {
-        eprintln!("SKIP: real scenes not found at {} (set TPSP_DATA_DIR)", dir.display());
+        eprintln!("SKIP: no real scenes at {} (set TPSP_DATA_DIR)", dir.display());
         None
     }
 }

@@ -433,7 +433,7 @@ mod tests {
         for k in 0..source.len() {
             scenes.push((source.id(k).unwrap(), source.get(k).unwrap()));
         }
-        let real = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/gpudrive_examples");
+        let real = crate::testkit::real_data_dir();
         match crate::source::SceneSource::parse(&format!("dir:{}", real.display())) {
             Ok(src) => {
                 for k in 0..src.len() {
