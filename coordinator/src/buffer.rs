@@ -229,6 +229,10 @@ impl SceneBuffer {
     pub fn iter_by_rank(&self) -> impl Iterator<Item = &BufferEntry> {
         self.order.values().filter_map(|&idx| self.slab.get(idx)).map(|s| &s.entry)
     }
+    /// The `n` entries of highest ξ_per, highest first (the newest first among equals).
+    pub fn top(&self, n: usize) -> impl Iterator<Item = &BufferEntry> {
+        self.order.values().rev().filter_map(|&idx| self.slab.get(idx)).map(|s| &s.entry).take(n)
+    }
     /// The ξ_per that the next evicted entry has.
     pub fn min_xi_per(&self) -> Option<f32> {
         self.order.first_key_value().map(|(k, _)| k.xi_per)

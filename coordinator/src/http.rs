@@ -1,5 +1,6 @@
 //! The coordinator's HTTP side (`coordinator.http_addr`, default a free loopback port, printed
-//! at start): Prometheus `/metrics` in the OpenMetrics text format (`prometheus-client`).
+//! at start): Prometheus `/metrics` in the OpenMetrics text format (`prometheus-client`), and
+//! the live status page (`/`, see [`crate::status`]).
 //!
 //! - Run state, read from the coordinator's state at each scrape: policy version, env steps,
 //!   km, episodes, env-steps/s, workers alive per role, Δξ (mean and std of the latest row), λ,
@@ -133,6 +134,14 @@ impl Metrics {
         self.restarts.get_or_create(&RoleLabels { role: role.to_string() }).inc();
     }
 
+    /// The restarts counted so far per role (learner, actor, perturber).
+    pub fn restarts(&self) -> Vec<(String, u64)> {
+        ["learner", "actor", "perturber"]
+            .iter()
+            .map(|r| (r.to_string(), self.restarts.get_or_create(&RoleLabels { role: r.to_string() }).get()))
+            .collect()
+    }
+
     fn observe_rpc(&self, path: &str, code: &str, seconds: f64) {
         let labels = RpcLabels { method: method_label(path), code: code.to_string() };
         self.rpc_requests.get_or_create(&labels).inc();
@@ -168,7 +177,8 @@ impl Metrics {
     }
 }
 
-fn role_name(r: tpsp_proto::v1::Role) -> &'static str {
+/// A role's label (`learner`, `actor`, `perturber`; `other` for an unspecified one).
+pub(crate) fn role_name(r: tpsp_proto::v1::Role) -> &'static str {
     match r {
         tpsp_proto::v1::Role::Learner => "learner",
         tpsp_proto::v1::Role::Actor => "actor",
@@ -247,29 +257,75 @@ where
     }
 }
 
-/// Serve `/metrics` on `listener` until `shutdown` resolves.
+/// Serve `/metrics`, the status page (`/`, [`crate::status`]), its data (`/api/status`) and
+/// B's scene renders (`/scene/{rank}.png`) on `listener` until `shutdown` resolves.
 pub async fn serve(
     listener: tokio::net::TcpListener,
     metrics: Arc<Metrics>,
     core: Arc<Mutex<Core>>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    use axum::extract::Path;
+    use axum::response::IntoResponse;
     use axum::routing::get;
+    use http::StatusCode;
+    use http::header::{CACHE_CONTROL, CONTENT_TYPE};
+    fn lock(core: &Mutex<Core>) -> std::sync::MutexGuard<'_, Core> {
+        core.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    let (m2, c2, c3) = (metrics.clone(), core.clone(), core.clone());
     let app = axum::Router::new()
         .route(
             "/metrics",
             get(move || {
                 let (metrics, core) = (metrics.clone(), core.clone());
                 async move {
-                    let text = {
-                        let c = core.lock().unwrap_or_else(|p| p.into_inner());
-                        metrics.render(&c)
-                    };
-                    ([(http::header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], text)
+                    let text = metrics.render(&lock(&core));
+                    ([(CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], text)
                 }
             }),
         )
-        .route("/", get(|| async { "tpsp coordinator: Prometheus metrics at /metrics\n" }));
+        .route(
+            "/api/status",
+            get(move || {
+                let (metrics, core) = (m2.clone(), c2.clone());
+                async move {
+                    let restarts = metrics.restarts();
+                    let body = crate::status::status_json(&lock(&core), &restarts).to_string();
+                    ([(CONTENT_TYPE, "application/json"), (CACHE_CONTROL, "no-store")], body)
+                }
+            }),
+        )
+        .route(
+            "/scene/{file}",
+            get(move |Path(file): Path<String>| {
+                let core = c3.clone();
+                async move {
+                    let rank = file.strip_suffix(".png").and_then(|r| r.parse::<usize>().ok());
+                    let Some(rank) = rank.filter(|&r| r < crate::status::TOP_ENTRIES) else {
+                        let msg = format!("no such render: /scene/{file} (ranks 0..{})\n", crate::status::TOP_ENTRIES);
+                        return (StatusCode::NOT_FOUND, msg).into_response();
+                    };
+                    let Some((entry, source)) = crate::status::entry_for_render(&lock(&core), rank) else {
+                        return (StatusCode::NOT_FOUND, format!("B holds no entry of rank {rank}\n")).into_response();
+                    };
+                    // Loading and drawing the scene happens off the runtime and the core's lock.
+                    let png = tokio::task::spawn_blocking(move || crate::status::render_entry(&entry, &source)).await;
+                    match png {
+                        Ok(Ok(bytes)) => {
+                            ([(CONTENT_TYPE, "image/png"), (CACHE_CONTROL, "no-store")], bytes).into_response()
+                        }
+                        Ok(Err(e)) => {
+                            (StatusCode::INTERNAL_SERVER_ERROR, format!("render failed: {e:#}\n")).into_response()
+                        }
+                        Err(e) => {
+                            (StatusCode::INTERNAL_SERVER_ERROR, format!("render task failed: {e}\n")).into_response()
+                        }
+                    }
+                }
+            }),
+        )
+        .route("/", get(|| async { ([(CONTENT_TYPE, "text/html; charset=utf-8")], crate::status::PAGE) }));
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await
 }
 

@@ -2,7 +2,7 @@
 //! policy store, scene sampler, per-version statistics), [`service`] the `tpsp.v1.Coordinator`
 //! gRPC layer over it, [`rundir`] the run directory, [`supervisor`] the process supervisor of
 //! `coordinator up`, [`server`] wires the service onto a TCP listener, and [`http`] serves the
-//! Prometheus metrics.
+//! Prometheus metrics and the live status page ([`status`]).
 
 #![forbid(unsafe_code)]
 
@@ -16,4 +16,5 @@ pub mod select;
 pub mod server;
 pub mod service;
 pub mod state;
+pub mod status;
 pub mod supervisor;

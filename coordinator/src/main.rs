@@ -344,7 +344,7 @@ async fn up(
             .with_context(|| format!("binding coordinator.http_addr {want}"))?;
         let at = l.local_addr()?;
         std::fs::write(root.join("http_addr"), format!("{at}\n")).ok();
-        eprintln!("coordinator: Prometheus metrics on http://{at}/metrics");
+        eprintln!("coordinator: status page on http://{at}/ (Prometheus metrics on http://{at}/metrics)");
         let (m, core) = (metrics.clone(), svc.core_handle());
         tokio::spawn(async move {
             if let Err(e) = tpsp_coordinator::http::serve(l, m, core, async {
@@ -576,7 +576,7 @@ async fn up(
         server.abort();
     }
     eprintln!(
-        "coordinator: {} after {:.0} s: {} versions, {} env steps ({:.0} steps/s overall), {} episodes, last version: return {:.3}, collision {:.1}%, off-road {:.1}%, goal {:.1}%; restarts {}",
+        "coordinator: {} after {:.0} s: {} versions, {} env steps ({:.0} steps/s overall on {}), {} episodes, last version: return {:.3}, collision {:.1}%, off-road {:.1}%, goal {:.1}%; restarts {}",
         if interrupted {
             "interrupted"
         } else if failure.is_some() {
@@ -588,6 +588,7 @@ async fn up(
         st.policy_version,
         st.env_steps,
         st.env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9),
+        tpsp_sim::bench::machine(),
         st.episodes,
         st.mean_return,
         100.0 * st.collision_rate,
@@ -670,6 +671,16 @@ async fn up(
                 "coordinator: no real scenes in $TPSP_DATA_DIR or ../shared/data/gpudrive_examples; skipping the real-scene evaluation"
             ),
         }
+        // What a driver that keeps its distance gets on the same held-out episodes: the IDM
+        // reference driver along the ego's logged path (`actor eval --driver idm`).
+        eprintln!("coordinator: evaluating the IDM reference driver on {}", cfg.run.eval_scenes);
+        run_driver_eval(
+            "idm",
+            &cfg.run.eval_scenes,
+            cfg.run.eval_episodes as usize,
+            &root.join("eval").join("reference-idm.json"),
+            &EvalSim::of(&cfg),
+        )?;
         print!("{}", eval_summary(&root.join("eval")));
     }
     Ok(())
@@ -690,14 +701,18 @@ fn eval_summary(eval: &Path) -> String {
         ("selected", "selected.json"),
         ("final, real scenes", "final-real.json"),
         ("selected, real scenes", "selected-real.json"),
+        ("IDM reference driver", "reference-idm.json"),
     ] {
         let Ok(text) = std::fs::read_to_string(eval.join(file)) else { continue };
         let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else { continue };
         let f = |k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
-        let version = v.get("policy_version").and_then(|x| x.as_u64()).unwrap_or(0);
+        let name = match v.get("driver") {
+            Some(_) => label.to_string(),
+            None => format!("{label} v{}", v.get("policy_version").and_then(|x| x.as_u64()).unwrap_or(0)),
+        };
         s.push_str(&format!(
             "  {:<26} {:>9} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>10.1} {:>9.1}\n",
-            format!("{label} v{version}"),
+            name,
             v.get("episodes").and_then(|x| x.as_u64()).unwrap_or(0),
             f("nc"),
             f("dac"),
@@ -751,9 +766,28 @@ fn run_eval(
     sim: &EvalSim<'_>,
     quiet: bool,
 ) -> Result<()> {
-    let actor = sibling_binary("actor");
-    let mut cmd = std::process::Command::new(&actor);
-    cmd.args(["eval", "--policy"]).arg(policy);
+    let mut cmd = eval_command(scenes, episodes, out, sim);
+    cmd.arg("--policy").arg(policy);
+    if let Some(seed) = sample {
+        cmd.args(["--sample", &seed.to_string()]);
+    }
+    if quiet {
+        cmd.stdout(std::process::Stdio::null());
+    }
+    run_actor(cmd, "actor eval")
+}
+
+/// `actor eval --driver DRIVER` (a reference driver instead of a policy) on the same episodes.
+fn run_driver_eval(driver: &str, scenes: &str, episodes: usize, out: &Path, sim: &EvalSim<'_>) -> Result<()> {
+    let mut cmd = eval_command(scenes, episodes, out, sim);
+    cmd.args(["--driver", driver]);
+    run_actor(cmd, "actor eval --driver")
+}
+
+/// `actor eval` on `scenes` under `sim`, writing `out`, before the policy or driver is named.
+fn eval_command(scenes: &str, episodes: usize, out: &Path, sim: &EvalSim<'_>) -> std::process::Command {
+    let mut cmd = std::process::Command::new(sibling_binary("actor"));
+    cmd.arg("eval");
     cmd.args(["--scenes", scenes, "--episodes", &episodes.to_string(), "--traffic", sim.traffic, "--out"]).arg(out);
     if sim.offroad_ends_episode {
         cmd.arg("--offroad-ends-episode");
@@ -761,15 +795,13 @@ fn run_eval(
     if sim.all_egos {
         cmd.arg("--all-egos");
     }
-    if let Some(seed) = sample {
-        cmd.args(["--sample", &seed.to_string()]);
-    }
-    if quiet {
-        cmd.stdout(std::process::Stdio::null());
-    }
-    let status = cmd.status().with_context(|| format!("starting {}", actor.display()))?;
+    cmd
+}
+
+fn run_actor(mut cmd: std::process::Command, what: &str) -> Result<()> {
+    let status = cmd.status().with_context(|| format!("starting {}", cmd.get_program().to_string_lossy()))?;
     if !status.success() {
-        bail!("actor eval failed ({status})");
+        bail!("{what} failed ({status})");
     }
     Ok(())
 }

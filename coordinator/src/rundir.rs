@@ -82,7 +82,7 @@ pub fn metrics_tag(column: &str) -> Option<String> {
 }
 
 /// Bins of the Δξ histogram column over [−1, 1].
-const DXI_HIST_RANGE: (f64, f64) = (-1.0, 1.0);
+pub const DXI_HIST_RANGE: (f64, f64) = (-1.0, 1.0);
 
 /// One `metrics.csv` row.
 #[derive(Clone, Debug, Default, PartialEq)]

@@ -64,6 +64,7 @@ impl CoordinatorService {
 impl v1::coordinator_server::Coordinator for CoordinatorService {
     async fn join(&self, req: Request<v1::JoinRequest>) -> Result<Response<v1::JoinReply>, Status> {
         self.authorize(&req)?;
+        let peer = req.remote_addr().map(|a| a.to_string());
         let r = req.into_inner();
         let expected = {
             let c = self.core();
@@ -78,6 +79,9 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         let info = JoinInfo::try_from(r)?;
         let mut c = self.core();
         let id = c.join(info.role.into(), info.name.clone(), info.advertise_addr.clone());
+        if let Some(m) = c.members.get_mut(&id) {
+            m.peer = peer;
+        }
         tracing::info!(worker_id = id, role = ?info.role, name = %info.name, "joined");
         Ok(Response::new(v1::JoinReply {
             worker_id: id,

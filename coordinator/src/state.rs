@@ -22,6 +22,9 @@ pub struct Member {
     pub role: v1::Role,
     pub name: String,
     pub last_seen: Instant,
+    /// The address the worker's Join came from (its host, as this coordinator sees it).
+    pub peer: Option<String>,
+    pub joined: Instant,
 }
 
 #[derive(Clone, Debug)]
@@ -131,6 +134,42 @@ pub struct Core {
     /// Scenes drawn from B / from D.
     pub drawn_from_buffer: u64,
     pub drawn_from_data: u64,
+    /// The rows with episodes since this coordinator started, thinned to at most
+    /// [`HISTORY_POINTS`] (the status page's curves; `metrics.csv` keeps every row).
+    pub history: History,
+}
+
+/// The most points [`History`] keeps.
+pub const HISTORY_POINTS: usize = 1024;
+
+/// The run's rows for live curves, thinned as they grow: once [`HISTORY_POINTS`] are held,
+/// every second one is dropped and from then on only every second new row is kept (and so on,
+/// doubling), so the curves span the whole run at an even spacing in versions.
+#[derive(Clone, Debug, Default)]
+pub struct History {
+    pub rows: Vec<MetricsRow>,
+    /// Keep one row in `stride` (a power of two).
+    stride: u64,
+    seen: u64,
+}
+
+impl History {
+    pub fn push(&mut self, row: &MetricsRow) {
+        let stride = self.stride.max(1);
+        self.seen += 1;
+        if !(self.seen - 1).is_multiple_of(stride) {
+            return;
+        }
+        self.rows.push(row.clone());
+        if self.rows.len() >= HISTORY_POINTS {
+            let mut k = 0;
+            self.rows.retain(|_| {
+                k += 1;
+                k % 2 == 1
+            });
+            self.stride = stride * 2;
+        }
+    }
 }
 
 impl Core {
@@ -161,6 +200,7 @@ impl Core {
             pagg: PerturberAgg::default(),
             drawn_from_buffer: 0,
             drawn_from_data: 0,
+            history: History::default(),
         }
     }
 
@@ -215,7 +255,8 @@ impl Core {
         if role == v1::Role::Perturber {
             self.perturber_addr = addr;
         }
-        self.members.insert(id, Member { role, name, last_seen: Instant::now() });
+        let now = Instant::now();
+        self.members.insert(id, Member { role, name, last_seen: now, peer: None, joined: now });
         id
     }
 
@@ -303,6 +344,7 @@ impl Core {
         }
         // Stats show the latest version that has episodes to speak for.
         if a.episodes > 0 {
+            self.history.push(&row);
             self.last_row = row;
         }
         self.agg = EpisodeAgg::default();
@@ -362,6 +404,11 @@ impl Core {
     }
 
     /// The id of scene `idx` of D.
+    /// The run's scene source D (shared; loading from it needs no lock on the core).
+    pub fn source(&self) -> Arc<SceneSource> {
+        Arc::clone(&self.source)
+    }
+
     pub fn scene_id(&self, idx: usize) -> Option<String> {
         self.source.id(idx).ok()
     }
@@ -437,6 +484,35 @@ impl Core {
 mod tests {
     use super::*;
     use tpsp_sim::perturb::{EgoPerturbation, ObjectPerturbation};
+
+    /// The status page's history keeps every row up to the cap, then halves itself and keeps
+    /// every second row from then on: rows 1, 3, 5, … once 1,024 have come, so it always spans
+    /// the run at an even spacing.
+    #[test]
+    fn history_thins_to_an_even_spacing_as_it_grows() {
+        let row = |v: u64| MetricsRow { version: v, ..Default::default() };
+        let mut h = History::default();
+        for v in 1..=(HISTORY_POINTS as u64 - 1) {
+            h.push(&row(v));
+        }
+        assert_eq!(h.rows.len(), HISTORY_POINTS - 1);
+        h.push(&row(HISTORY_POINTS as u64));
+        assert_eq!(h.rows.len(), HISTORY_POINTS / 2);
+        assert!(h.rows.iter().enumerate().all(|(i, r)| r.version == 2 * i as u64 + 1));
+        // From now on every second row: 1025 is kept, 1026 not, 1027 is.
+        for v in HISTORY_POINTS as u64 + 1..=HISTORY_POINTS as u64 + 3 {
+            h.push(&row(v));
+        }
+        let tail: Vec<u64> = h.rows.iter().rev().take(2).map(|r| r.version).collect();
+        assert_eq!(tail, [1027, 1025]);
+        // 100,000 rows later it still holds at most the cap, spanning all of them.
+        for v in 1028..100_000 {
+            h.push(&row(v));
+        }
+        assert!(h.rows.len() <= HISTORY_POINTS);
+        assert!(h.rows.last().unwrap().version > 99_000, "{:?}", h.rows.last().map(|r| r.version));
+        assert_eq!(h.rows[0].version, 1);
+    }
 
     fn core(budget: u64) -> Core {
         let mut cfg = RunConfig::default();

@@ -159,8 +159,9 @@ pub struct CoordinatorSection {
     pub max_restarts: u32,
     /// Window for counting restarts, s (default 120).
     pub restart_window_s: u32,
-    /// HTTP listen address of Prometheus `/metrics` (default 127.0.0.1:0, a free loopback
-    /// port, printed at start and written to `RUN_DIR/http_addr`); empty = off.
+    /// HTTP listen address of Prometheus `/metrics` and the live status page `/` (default
+    /// 127.0.0.1:0, a free loopback port, printed at start and written to `RUN_DIR/http_addr`);
+    /// empty = off.
     pub http_addr: String,
 }
 

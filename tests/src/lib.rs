@@ -87,3 +87,23 @@ pub fn python_venv(name: &str, packages: &[&str]) -> Option<PathBuf> {
     std::fs::write(&marker, &want).ok()?;
     Some(dir)
 }
+
+/// A headless Chromium to check the status page with: `$TPSP_CHROMIUM`, else the first of
+/// `chromium`, `chromium-browser`, `google-chrome` on `PATH` (Debian's package is `chromium`).
+/// `None`, with the reason on stderr, where there is none: the check then skips.
+pub fn chromium() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("TPSP_CHROMIUM") {
+        return Some(PathBuf::from(p));
+    }
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    for name in ["chromium", "chromium-browser", "google-chrome"] {
+        for dir in std::env::split_paths(&path) {
+            let p = dir.join(name);
+            if p.is_file() {
+                return Some(p);
+            }
+        }
+    }
+    eprintln!("SKIP: no Chromium (install Debian's `chromium` package, or set TPSP_CHROMIUM)");
+    None
+}

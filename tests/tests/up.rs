@@ -78,6 +78,7 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     let mut perturber_killed = false;
     let mut learner_killed = false;
     let mut scrape: Option<String> = None;
+    let mut page_check: Option<std::thread::JoinHandle<Result<String, String>>> = None;
     loop {
         while let Ok(l) = rx.try_recv() {
             if let Some(rest) = l.strip_prefix("coordinator: started actor-0 (pid ") {
@@ -99,6 +100,12 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
             let st = Command::new("kill").args(["-9", &pid.to_string()]).status().expect("kill runs");
             assert!(st.success(), "kill -9 {pid}");
             killed = true;
+        }
+        if page_check.is_none() && rows >= 3 {
+            // The status page mid-run, on its own thread (Chromium takes seconds to start).
+            let addr = std::fs::read_to_string(run_dir.join("http_addr")).expect("RUN_DIR/http_addr");
+            let dir = run_dir.clone();
+            page_check = Some(std::thread::spawn(move || status_page_check(addr.trim(), &dir)));
         }
         if !perturber_killed && rows >= 4 {
             let pid = perturber_pid.expect("the coordinator names perturber-0's pid");
@@ -130,6 +137,11 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     }
     let text = log.join("\n");
     let stdout = out_thread.join().unwrap_or_default();
+    let page = page_check.expect("the run ended before the status page was checked").join().expect("page check thread");
+    match page {
+        Ok(note) => eprintln!("{note}"),
+        Err(e) => panic!("status page: {e}"),
+    }
     assert!(killed, "the run ended before an actor could be killed:\n{text}");
     assert!(text.contains("coordinator: actor-0 exited"), "the kill was not noticed:\n{text}");
     assert!(text.contains("coordinator: restarted actor-0"), "actor-0 was not restarted:\n{text}");
@@ -230,13 +242,88 @@ fn python_check(venv: Option<&std::path::Path>, name: &str, arg: &std::path::Pat
     eprintln!("{}", text.trim());
 }
 
-/// A plain HTTP/1.1 GET (the whole response, headers included).
-fn http_get(addr: &str, path: &str) -> String {
+/// The status page mid-run: `/api/status` holds the run (its workers, a version, curves), `/`
+/// is the page, `/scene/0.png` a PNG once B holds an entry; then, where Chromium is installed,
+/// the page as a browser runs it: its DOM after the script ran (worker rows, the version, the
+/// canvases) and a screenshot, `RUN_DIR/status.png`.
+fn status_page_check(addr: &str, run_dir: &std::path::Path) -> Result<String, String> {
+    let body = |r: &str| r.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default();
+    let api = http_get(addr, "/api/status");
+    if !api.starts_with("HTTP/1.1 200") {
+        return Err(format!("/api/status: {api}"));
+    }
+    let s: serde_json::Value =
+        serde_json::from_str(&body(&api)).map_err(|e| format!("/api/status JSON: {e}: {api}"))?;
+    let workers = s["workers"].as_array().map_or(0, |w| w.len());
+    // Four workers, though one may be between a kill and its restart's Join.
+    if workers < 3 || s["version"].as_u64().unwrap_or(0) == 0 || s["history"].as_array().is_none_or(|h| h.is_empty()) {
+        return Err(format!("/api/status lacks the run: {s}"));
+    }
+    let roles: Vec<&str> = s["workers"].as_array().into_iter().flatten().filter_map(|w| w["role"].as_str()).collect();
+    for r in ["learner", "actor"] {
+        if !roles.contains(&r) {
+            return Err(format!("no {r} among the workers: {s}"));
+        }
+    }
+    let page = http_get(addr, "/");
+    if !(page.starts_with("HTTP/1.1 200") && page.contains("id=\"workers\"") && page.contains("/api/status")) {
+        return Err(format!("/ is not the status page: {}", &page[..page.len().min(400)]));
+    }
+    if s["buffer"]["top"].as_array().is_some_and(|t| !t.is_empty()) {
+        let png = http_get_bytes(addr, "/scene/0.png");
+        let at = png.windows(4).position(|w| w == b"\r\n\r\n").map_or(0, |i| i + 4);
+        if !(png.starts_with(b"HTTP/1.1 200") && png[at..].starts_with(b"\x89PNG")) {
+            return Err(format!("/scene/0.png: {}", String::from_utf8_lossy(&png[..png.len().min(300)])));
+        }
+    }
+    let bad = http_get(addr, "/scene/x.png");
+    if !bad.starts_with("HTTP/1.1 404") {
+        return Err(format!("/scene/x.png should be 404: {bad}"));
+    }
+    let Some(chrome) = tpsp_tests::chromium() else {
+        return Ok("status page: API and page checked; SKIP the browser check (no Chromium)".into());
+    };
+    let url = format!("http://{addr}/");
+    let headless = |extra: &[&str]| {
+        Command::new(&chrome)
+            .args(["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--virtual-time-budget=4000"])
+            .args(extra)
+            .arg(&url)
+            .output()
+            .map_err(|e| format!("starting {}: {e}", chrome.display()))
+    };
+    let dom = headless(&["--dump-dom"])?;
+    let dom = String::from_utf8_lossy(&dom.stdout).into_owned();
+    let rows = dom.matches("<tr class=\"worker\">").count();
+    let version_shown = dom.split("id=\"version\">").nth(1).is_some_and(|t| t.starts_with('v'));
+    if rows < 3 || !version_shown || !dom.contains("id=\"curve-goal\"") || !dom.contains("data-updated=") {
+        return Err(format!("the page as Chromium ran it lacks the run ({rows} worker rows): {dom}"));
+    }
+    let shot = run_dir.join("status.png");
+    let arg = format!("--screenshot={}", shot.display());
+    headless(&[&arg, "--window-size=1280,1400"])?;
+    let png = std::fs::read(&shot).map_err(|e| format!("no screenshot at {}: {e}", shot.display()))?;
+    if !png.starts_with(b"\x89PNG") || png.len() < 20_000 {
+        return Err(format!("the screenshot {} is not a drawn page ({} bytes)", shot.display(), png.len()));
+    }
+    Ok(format!(
+        "status page: API, page, DOM in Chromium ({rows} worker rows) and screenshot {} checked",
+        shot.display()
+    ))
+}
+
+/// A plain HTTP/1.1 GET as bytes (the whole response, headers included).
+fn http_get_bytes(addr: &str, path: &str) -> Vec<u8> {
     use std::io::{Read, Write};
     let mut c = std::net::TcpStream::connect(addr).unwrap_or_else(|e| panic!("connecting to {addr}: {e}"));
     c.set_read_timeout(Some(Duration::from_secs(10))).expect("timeout");
     write!(c, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").expect("request");
-    let mut out = String::new();
-    c.read_to_string(&mut out).expect("response");
+    let mut out = Vec::new();
+    c.read_to_end(&mut out).expect("response");
     out
+}
+
+/// A plain HTTP/1.1 GET (the whole response, headers included).
+fn http_get(addr: &str, path: &str) -> String {
+    String::from_utf8_lossy(&http_get_bytes(addr, path)).into_owned()
 }
