@@ -195,6 +195,13 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
         }
     }
     assert!(stdout.contains("evaluation of policy"), "{stdout}");
+    // The IDM reference driver on the same held-out episodes, a row of the summary.
+    let idm: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("eval/reference-idm.json")).expect("eval/reference-idm.json"),
+    )
+    .expect("reference JSON");
+    assert_eq!((idm["driver"].as_str(), idm["episodes"].as_u64()), (Some("idm"), Some(8)), "{idm}");
+    assert!(stdout.contains("IDM reference driver"), "{stdout}");
     // Checkpoint selection on the validation scenes: the selected version is one of the
     // validated candidates, the latest among them, and it was evaluated like the final one.
     let sel: serde_json::Value =
