@@ -137,27 +137,9 @@ impl EvalReport {
     }
 }
 
-/// Evaluate `policy` on scenes 0..episodes of `source` (cycled if it is smaller): greedily, or
-/// with actions sampled from `Rng::new(seed)` when `sample` is `Some(seed)`. All scenes are
-/// loaded first, so a bad scene is an error before any episode runs.
-#[allow(clippy::too_many_arguments)]
-pub fn evaluate(
-    policy: &Policy,
-    policy_version: u64,
-    source: &SceneSource,
-    spec: &str,
-    episodes: usize,
-    sim: SimConfig,
-    threads: usize,
-    sample: Option<u64>,
-    all_egos: bool,
-) -> anyhow::Result<EvalReport> {
-    let starts = eval_starts(source, spec, episodes, all_egos)?;
-    evaluate_starts(policy, policy_version, spec, starts, sim, threads, sample)
-}
-
-/// The starts [`evaluate`] runs: scenes 0..episodes of `source` (cycled if it is smaller),
-/// unperturbed; with `all_egos`, every controllable vehicle of every scene as the ego once.
+/// The starts `actor eval --scenes` runs: scenes 0..episodes of `source` (cycled if it is
+/// smaller), unperturbed; with `all_egos`, every controllable vehicle of every scene as the ego
+/// once. All scenes are loaded first, so a bad scene is an error before any episode runs.
 pub fn eval_starts(
     source: &SceneSource,
     spec: &str,
@@ -357,7 +339,8 @@ pub fn rollouts(
     Ok(results.into_iter().flatten().collect())
 }
 
-/// Evaluate `policy` on one episode from each of `starts` (scene id, start), as [`evaluate`].
+/// Evaluate `policy` on one episode from each of `starts` (scene id, start): greedily, or with
+/// actions sampled from `Rng::new(seed)` when `sample` is `Some(seed)`.
 pub fn evaluate_starts(
     policy: &Policy,
     policy_version: u64,
@@ -414,7 +397,8 @@ mod tests {
         let policy = Policy::new(PolicyConfig::default(), 3, &Device::Cpu).unwrap();
         let spec = "gen:*@700..710";
         let source = SceneSource::parse(spec).unwrap();
-        evaluate(&policy, 1, &source, spec, 10, SimConfig::default(), 1, sample, false).unwrap()
+        let starts = eval_starts(&source, spec, 10, false).unwrap();
+        evaluate_starts(&policy, 1, spec, starts, SimConfig::default(), 1, sample).unwrap()
     }
 
     fn outcomes(r: &EvalReport) -> Vec<(u32, u32)> {

@@ -266,9 +266,7 @@ fn eval_driver(
 ) -> Result<()> {
     use tpsp_actor::eval::{Driver, evaluate_driver};
     let d = Driver::parse(driver).with_context(|| format!("unknown --driver {driver:?} (log | idm)"))?;
-    let traffic =
-        tpsp_sim::Traffic::parse(traffic).with_context(|| format!("unknown --traffic {traffic:?} (log | reactive)"))?;
-    let sim = tpsp_sim::SimConfig { traffic, offroad_ends_episode, ..Default::default() };
+    let sim = eval_sim(traffic, offroad_ends_episode)?;
     let (spec, starts) = on.starts()?;
     let report = evaluate_driver(d, &spec, &starts, sim)?;
     write_report(&report, out)
@@ -650,15 +648,21 @@ fn load_policy(
     obs: &str,
     (traffic, offroad_ends_episode): (&str, bool),
 ) -> Result<(Policy, u64, tpsp_sim::SimConfig)> {
-    let traffic =
-        tpsp_sim::Traffic::parse(traffic).with_context(|| format!("unknown --traffic {traffic:?} (log | reactive)"))?;
+    let base = eval_sim(traffic, offroad_ends_episode)?;
     let layout =
         tpsp_sim::ObsLayout::preset(obs).with_context(|| format!("unknown --obs {obs:?} (default | gpudrive)"))?;
     let bytes = std::fs::read(policy).with_context(|| format!("reading {}", policy.display()))?;
     let (p, meta) = Policy::from_snapshot(&bytes, &layout, &Device::Cpu)
         .with_context(|| format!("loading {}", policy.display()))?;
-    let sim = tpsp_sim::SimConfig { obs: layout, traffic, offroad_ends_episode, ..Default::default() };
+    let sim = tpsp_sim::SimConfig { obs: layout, ..base };
     Ok((p, meta.policy_version, sim))
+}
+
+/// The evaluation world of `--traffic` and `--offroad-ends-episode` (the rest built in).
+fn eval_sim(traffic: &str, offroad_ends_episode: bool) -> Result<tpsp_sim::SimConfig> {
+    let traffic =
+        tpsp_sim::Traffic::parse(traffic).with_context(|| format!("unknown --traffic {traffic:?} (log | reactive)"))?;
+    Ok(tpsp_sim::SimConfig { traffic, offroad_ends_episode, ..Default::default() })
 }
 
 /// The stage-1 starts of a generated source: one unperturbed episode per scene.
