@@ -10,6 +10,8 @@ use tpsp_proto::chunk::ChunkView;
 pub struct Returns {
     pub gamma: f32,
     pub lambda: f32,
+    /// Bootstrap time-limit ends from V(s_final) (`learner.bootstrap_time_limit`); false: 0.
+    pub bootstrap_time_limit: bool,
 }
 
 /// Reused GAE output buffers.
@@ -35,6 +37,7 @@ impl Batcher {
                 terminated: c.dones(),
                 truncated: c.truncated(),
                 trunc_values: c.trunc_values(),
+                bootstrap_truncated: r.bootstrap_time_limit,
             },
             r.gamma,
             r.lambda,

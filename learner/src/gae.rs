@@ -22,6 +22,9 @@ pub struct GaeInput<'a> {
     pub truncated: &'a [u8],
     /// `[T][E]`: V(s_final) where `truncated`, anything elsewhere.
     pub trunc_values: &'a [f32],
+    /// Bootstrap truncated steps from `trunc_values`; false treats the time limit as the
+    /// end of the task (next value 0; `learner.bootstrap_time_limit`).
+    pub bootstrap_truncated: bool,
 }
 
 /// Write advantages and returns (`[T][E]` each). Panics only on mismatched lengths, which is
@@ -40,7 +43,7 @@ pub fn gae(inp: &GaeInput<'_>, gamma: f32, lambda: f32, advantages: &mut [f32], 
             let (next_value, next_nonterminal) = if inp.terminated[i] != 0 {
                 (0.0, 0.0)
             } else if inp.truncated[i] != 0 {
-                (inp.trunc_values[i], 0.0)
+                (if inp.bootstrap_truncated { inp.trunc_values[i] } else { 0.0 }, 0.0)
             } else {
                 (inp.values[i + e_n], 1.0)
             };
@@ -57,6 +60,20 @@ mod tests {
     use super::*;
 
     fn run(r: &[f32], v: &[f32], term: &[u8], trunc: &[u8], tv: &[f32], g: f32, l: f32) -> (Vec<f32>, Vec<f32>) {
+        run_with(r, v, term, trunc, tv, g, l, true)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_with(
+        r: &[f32],
+        v: &[f32],
+        term: &[u8],
+        trunc: &[u8],
+        tv: &[f32],
+        g: f32,
+        l: f32,
+        bootstrap_truncated: bool,
+    ) -> (Vec<f32>, Vec<f32>) {
         let t = r.len();
         let mut a = vec![0.0; t];
         let mut ret = vec![0.0; t];
@@ -69,6 +86,7 @@ mod tests {
                 terminated: term,
                 truncated: trunc,
                 trunc_values: tv,
+                bootstrap_truncated,
             },
             g,
             l,
@@ -113,6 +131,25 @@ mod tests {
     }
 
     #[test]
+    fn a_time_limit_that_ends_the_task_does_not_bootstrap() {
+        // The same as above with bootstrap_truncated = false: step 1's next value is 0 however
+        // large V(s_final) is, as at a termination: A1 = −0.4, A0 = 0.572, A2 = 1.88.
+        let (a, _) = run_with(
+            &[1.0, 0.0, 2.0],
+            &[0.5, 0.4, 0.3, 0.2],
+            &[0, 0, 0],
+            &[0, 1, 0],
+            &[0.0, 1.0, 0.0],
+            0.9,
+            0.8,
+            false,
+        );
+        for (x, y) in a.iter().zip([0.572f32, -0.4, 1.88]) {
+            assert!((x - y).abs() < 1e-5, "{a:?}");
+        }
+    }
+
+    #[test]
     fn envs_are_independent() {
         // Two envs interleaved [T][E]: env 1 terminates at t = 0, env 0 does not.
         let r = [1.0, 1.0, 0.0, 0.0];
@@ -128,6 +165,7 @@ mod tests {
                 terminated: &[0, 1, 0, 0],
                 truncated: &[0; 4],
                 trunc_values: &[0.0; 4],
+                bootstrap_truncated: true,
             },
             0.5,
             1.0,

@@ -193,7 +193,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         ent_coef: l.ent_coef,
         max_grad_norm: l.max_grad_norm,
     };
-    let returns = Returns { gamma: l.gamma, lambda: l.gae_lambda };
+    let returns = Returns { gamma: l.gamma, lambda: l.gae_lambda, bootstrap_time_limit: l.bootstrap_time_limit };
     let mut rng = Rng::stream(cfg.run.seed, 0x1EA7);
     let mut batch = Batch::default();
     let mut batcher = Batcher::default();

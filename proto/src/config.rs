@@ -94,6 +94,14 @@ pub struct LearnerSection {
     pub gamma: f32,
     /// GAE λ (default 0.95).
     pub gae_lambda: f32,
+    /// At a step that ends the episode by the time limit, bootstrap the return from
+    /// V(s_final), the value of the episode's last observation (default true). False treats the
+    /// time limit as the end of the task (the next value is 0), which is what it is when the
+    /// observation carries the time left and the goal counts only by the limit (Pardo et al.
+    /// 2018, "Time limits in reinforcement learning"): V(s_final) at 0 time left is then a
+    /// value the critic never trains on, and whatever it extrapolates is credited to running
+    /// out of time.
+    pub bootstrap_time_limit: bool,
     /// Value-loss coefficient (default 0.5).
     pub vf_coef: f32,
     /// Entropy coefficient (default 0.01).
@@ -131,6 +139,7 @@ impl Default for LearnerSection {
             clip: 0.2,
             gamma: 0.99,
             gae_lambda: 0.95,
+            bootstrap_time_limit: true,
             vf_coef: 0.5,
             ent_coef: 0.01,
             max_grad_norm: 0.5,

@@ -142,6 +142,13 @@ pub struct RewardConfig {
     /// the sparse goal reward (+0.5, discounted over up to 80 steps) and the progress shaping
     /// (whose sum does not depend on the pace) barely do.
     pub per_step: f32,
+    /// Paid once, at the step the episode reaches its time limit, by every agent still driving
+    /// (not arrived, not collided, not ended off-road; default 0, off). A negative value is a
+    /// cost for running out of time: with the sparse goal (+0.5, discounted) and the progress
+    /// shaping alone, a policy that drives a little under the pace the goal needs loses only
+    /// the last stretch of the shaping and the small goal reward, which the near-miss cost
+    /// can outweigh.
+    pub timeout: f32,
 }
 
 impl Default for RewardConfig {
@@ -159,6 +166,7 @@ impl RewardConfig {
         goal_progress: 0.0,
         ttc_violation: 0.0,
         per_step: 0.0,
+        timeout: 0.0,
     };
 }
 
@@ -261,6 +269,7 @@ impl SimConfig {
             ("reward.goal_progress", self.reward.goal_progress),
             ("reward.ttc_violation", self.reward.ttc_violation),
             ("reward.per_step", self.reward.per_step),
+            ("reward.timeout", self.reward.timeout),
         ] {
             if !v.is_finite() {
                 errs.push(format!("{k} must be finite, got {v}"));

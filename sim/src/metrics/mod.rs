@@ -3,19 +3,21 @@
 //! [`MetricsTracker::new`] at the episode start, [`MetricsTracker::observe`] after every step
 //! (allocation-free), [`MetricsTracker::finish`] at the end gives [`EpisodeMetrics`]:
 //!
-//! - **NC** (no at-fault collision), minimum over time: 0 for an at-fault collision with an
-//!   agent, 0.5 for one with a static object, 1 otherwise. A collision is classified
+//! - **NC** (no at-fault collision), minimum over time: 0 for an at-fault collision with a
+//!   vehicle, pedestrian or cyclist, 1 otherwise (NAVSIM's 0.5 for a static object never applies:
+//!   see below). A collision is classified
 //!   ([`classify_collision`]) in NAVSIM's order: stopped-ego (ego speed < 0.05 m/s),
 //!   stopped-track (other speed < 0.05 m/s), active-rear (the other's centre is more than 150°
 //!   off the ego heading, seen from the ego's rear axle — nuPlan's `is_agent_behind`),
 //!   active-front (the other's box touches the front edge of the ego box), else active-lateral.
 //!   At fault ([`at_fault`]): active-front, stopped-track, or active-lateral while the ego is
 //!   off-road at that step (our stand-in for NAVSIM's "multiple lanes or non-drivable area").
-//! - **Static objects** *(ours)*: the scenes hold only vehicles, pedestrians and cyclists (the
-//!   format's `other`/`unset` objects are skipped at compile time), so NAVSIM's static classes
-//!   (cones, barriers) do not exist. A *vehicle* whose valid log never strays more than
-//!   [`STATIC_MAX_DISPLACEMENT_M`] from its first valid position (a parked car) stands in for
-//!   one; pedestrians and cyclists are always agents ([`is_static_object`]).
+//! - **Static objects**: the scenes hold only vehicles, pedestrians and cyclists (the format's
+//!   `other`/`unset` objects are skipped at compile time), so NAVSIM's static classes (cones,
+//!   barriers), the only ones its NC scores 0.5, do not exist, and every at-fault collision
+//!   scores 0 — a parked car included, as NAVSIM and ARCHITECTURE §6 score any vehicle. (An
+//!   earlier reading scored a vehicle that never moved in its log as static, 0.5.)
+//!   [`is_static_object`] still tells a parked vehicle apart, for `sim rollout --log`.
 //! - **DAC**: 0 if the ego ever touches a road edge (`StepEvents::off_road`), else 1.
 //! - **TTC** (binary): at every observed state (the initial one included), unless the ego's
 //!   speed is below 5e-3 m/s, the ego box is moved along its heading at its speed by 0, 0.3, 0.6
@@ -25,11 +27,15 @@
 //!   pose, which flags a faster follower that would pass the ego's current position). Any hit
 //!   → 0. As in NAVSIM only objects overlapping at t₀ (`World::ego_ignore`) are excluded, so
 //!   the collided object counts too.
-//! - **EP**: the ego's final position projected onto the logged ego route (its valid log
-//!   positions, steps 10–90), as arc length over the route length, clipped to [0, 1]; 1 when the
-//!   route is shorter than 1 m, and *(ours)* 1 when the goal was reached, since the episode
-//!   stops 2 m short of the goal (the route's end in the real scenes; 1 s of the log before it
-//!   in the generated ones, [`crate::generate::GOAL_LEAD_STEPS`]).
+//! - **EP**: progress along the logged ego route (its valid log positions, steps 10–90), from
+//!   where the ego actually started to where the goal counts as reached: with s(p) the arc
+//!   length of p's projection onto the route, EP = (s(end) − s(start)) / (s(goal) − r − s(start)),
+//!   clipped to [0, 1], r the goal radius; 1 when that stretch is shorter than 1 m. So a start
+//!   shifted forward along the route earns no progress, and a reached goal gives 1 because the
+//!   ego got there, not by a rule (the episode ends inside the radius; the goal is the route's
+//!   end in the real scenes and 1 s of the log before it in the generated ones,
+//!   [`crate::generate::GOAL_LEAD_STEPS`]). An earlier reading measured from the logged start
+//!   over the whole route and set EP = 1 at the goal.
 //! - goal, collided (any fault), off-road (ever), km driven (sum of per-step ego displacement).
 //!
 //! Boxes in collision tests are the collision boxes (`collision_box_scale`), as in the world.
@@ -58,7 +64,7 @@ pub const STATIC_MAX_DISPLACEMENT_M: f32 = 0.5;
 pub const REAR_AXLE_BEHIND_CENTRE_FRAC: f32 = 0.282;
 /// nuPlan's `is_agent_behind` tolerance: more than 150° off the heading is behind.
 pub const BEHIND_ANGLE_DEG: f32 = 150.0;
-/// A logged route shorter than this gives EP = 1, m.
+/// A stretch to the goal shorter than this gives EP = 1, m.
 pub const MIN_ROUTE_LEN_M: f32 = 1.0;
 
 /// NAVSIM's collision types.
@@ -75,7 +81,7 @@ pub enum CollisionKind {
 /// One episode's metrics for the ego.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeMetrics {
-    /// No at-fault collision: 1, 0.5 (at fault, static object) or 0 (at fault, agent).
+    /// No at-fault collision: 1, or 0 (an at-fault collision).
     pub nc: f32,
     /// Drivable-area compliance: 0 if the ego ever touched a road edge, else 1.
     pub dac: f32,
@@ -173,10 +179,16 @@ pub fn is_static_object(scene: &Scene, obj: usize) -> bool {
 }
 
 /// Does the ego's projected box hit an object ahead within 0.9 s (NAVSIM TTC)?
+#[inline]
 pub(crate) fn ttc_hit(w: &World, ego: usize) -> bool {
+    ttc_offender(w, ego).is_some()
+}
+
+/// The TTC test of [`ttc_hit`], naming the first object (by index) that fails it.
+pub fn ttc_offender(w: &World, ego: usize) -> Option<usize> {
     let speed = w.speed[ego];
     if speed.is_nan() || speed < TTC_MIN_EGO_SPEED_MPS {
-        return false;
+        return None;
     }
     let me = w.obb(ego, true);
     let (s, c) = me.heading.sin_cos();
@@ -200,11 +212,11 @@ pub(crate) fn ttc_hit(w: &World, ego: usize) -> bool {
                 continue;
             }
             if e_t.intersects(&o_t) {
-                return true;
+                return Some(j);
             }
         }
     }
-    false
+    None
 }
 
 /// Arc length of the projection of `p` onto the ego's logged route (valid log points of steps
@@ -254,6 +266,9 @@ pub struct MetricsTracker {
     last: [f32; 2],
     steps: u32,
     ended: bool,
+    /// Route arc length of the ego's start and of the point where its goal counts as reached.
+    route_start: f32,
+    route_target: f32,
 }
 
 impl MetricsTracker {
@@ -261,6 +276,9 @@ impl MetricsTracker {
     pub fn new(w: &World) -> MetricsTracker {
         let ego = w.ego_obj();
         let ttc = if ttc_hit(w, ego) { 0.0 } else { 1.0 };
+        let (route_start, _) = route_progress(&w.scene, [w.x[ego], w.y[ego]]);
+        let goal = w.goal.first().copied().unwrap_or([w.x[ego], w.y[ego]]);
+        let route_target = route_progress(&w.scene, goal).0 - w.cfg.goal_radius_m;
         MetricsTracker {
             ego,
             nc: 1.0,
@@ -275,7 +293,22 @@ impl MetricsTracker {
             last: [w.x[ego], w.y[ego]],
             steps: 0,
             ended: false,
+            route_start,
+            route_target,
         }
+    }
+
+    /// Route arc length of the point where the ego's goal counts as reached, m.
+    pub fn route_target(&self) -> f32 {
+        self.route_target
+    }
+
+    /// EP for the ego at `p` (see the module docs), and the route arc length of `p`.
+    pub fn progress(&self, scene: &Scene, p: [f32; 2]) -> (f32, f32) {
+        let (s, _) = route_progress(scene, p);
+        let stretch = self.route_target - self.route_start;
+        let ep = if stretch < MIN_ROUTE_LEN_M { 1.0 } else { ((s - self.route_start) / stretch).clamp(0.0, 1.0) };
+        (ep, s)
     }
 
     /// Record the step just taken. Ignored once the ego's episode has ended.
@@ -300,7 +333,7 @@ impl MetricsTracker {
             self.collided = true;
             if at_fault(kind, ev.off_road) {
                 self.at_fault = true;
-                self.nc = self.nc.min(if is_static_object(&w.scene, j) { 0.5 } else { 0.0 });
+                self.nc = 0.0;
             }
         }
         if self.ttc > 0.0 && ttc_hit(w, ego) {
@@ -311,8 +344,7 @@ impl MetricsTracker {
 
     /// The episode's metrics (EP from the ego's final position).
     pub fn finish(self, w: &World) -> EpisodeMetrics {
-        let (s, total) = route_progress(&w.scene, [w.x[self.ego], w.y[self.ego]]);
-        let ep = if total < MIN_ROUTE_LEN_M || self.goal { 1.0 } else { (s / total).clamp(0.0, 1.0) };
+        let (ep, _) = self.progress(&w.scene, [w.x[self.ego], w.y[self.ego]]);
         EpisodeMetrics {
             nc: self.nc,
             dac: if self.off_road { 0.0 } else { 1.0 },

@@ -94,13 +94,16 @@ fn driving_into_a_stopped_car_is_stopped_track_at_fault() {
 }
 
 #[test]
-fn driving_into_a_parked_car_scores_half() {
+fn driving_into_a_parked_car_scores_zero() {
+    // A vehicle that never moves in its log is still a vehicle: NC 0, as NAVSIM scores any
+    // vehicle (its 0.5 is for static classes, cones and barriers, which the scenes do not hold).
     let sc = scene(vec![track(0.0, 0.0, 0.0, 10.0), track(20.0, 0.0, 0.0, 0.0)], vec![far_edge()]);
     assert!(is_static_object(&sc, 1));
     let mut w = world(&sc, &Perturbation::ZERO);
     let m = run(&mut w, |_| coast());
     assert_eq!(m.collision_kind, Some(CollisionKind::StoppedTrack));
-    assert_eq!(m.nc, 0.5);
+    assert!(m.at_fault);
+    assert_eq!(m.nc, 0.0);
 }
 
 #[test]
@@ -141,6 +144,26 @@ fn ttc_fails_when_closing_within_0_9_s_even_without_a_collision() {
 }
 
 #[test]
+fn ttc_counts_the_half_plane_ahead_not_a_cone() {
+    // Ours: an object counts when its moved centre is ahead of the moved ego (x > 0 in the ego
+    // frame), a half-plane. A car beside the ego and 1 m ahead of it (62° off the heading, so
+    // outside nuPlan's ±30° `is_agent_ahead` cone), boxes overlapping, counts: it is the cut-in
+    // and merge conflict. The same car 1 m behind does not (a follower is never the ego's fault).
+    use crate::threat::testkit::set_state;
+    let sc = scene(vec![far_goal(track(0.0, 0.0, 0.0, 10.0)), track(0.0, 40.0, 0.0, 10.0)], vec![far_edge()]);
+    let mut w = world(&sc, &Perturbation::ZERO);
+    let (x, y) = (w.x[0], w.y[0]);
+    set_state(&mut w, 1, x + 1.0, y + 1.9, 0.0, 10.0);
+    assert!((1.9f32).atan2(1.0).to_degrees() > 60.0);
+    assert!(ttc_hit(&w, 0));
+    set_state(&mut w, 1, x - 1.0, y + 1.9, 0.0, 10.0);
+    assert!(!ttc_hit(&w, 0));
+    // Beside and ahead but 2.1 m to the side (boxes 2 m wide, parallel): no overlap, no hit.
+    set_state(&mut w, 1, x + 1.0, y + 2.1, 0.0, 10.0);
+    assert!(!ttc_hit(&w, 0));
+}
+
+#[test]
 fn expert_like_drive_scores_full_marks() {
     // The ego repeats its log: 5 m/s for 80 steps = the 40 m route.
     let sc = scene(vec![far_goal(track(0.0, 0.0, 0.0, 5.0)), track(0.0, 30.0, 0.0, 5.0)], vec![far_edge()]);
@@ -159,15 +182,53 @@ fn expert_like_drive_scores_full_marks() {
 
 #[test]
 fn stopping_halfway_gives_half_progress() {
-    // 36 steps at 5 m/s (18 m), then braking: 3.12 m more, so EP = 21.12 / 40 = 0.528.
+    // 36 steps at 5 m/s (18 m), then braking: 3.12 m more. The far goal projects onto the
+    // route's end (40 m), so the goal counts from 38 m: EP = 21.12 / 38 = 0.5558.
     let sc = scene(vec![far_goal(track(0.0, 0.0, 0.0, 5.0))], vec![far_edge()]);
     let mut w = world(&sc, &Perturbation::ZERO);
     let x0 = w.x[0];
     let m = run(&mut w, |w| if w.step_idx < 36 { coast() } else { brake(w) });
     assert!((w.x[0] - x0 - 21.12).abs() < 0.01, "{}", w.x[0] - x0);
-    assert!((m.ep - 0.528).abs() < 1e-3, "{m:?}");
+    assert!((m.ep - 21.12 / 38.0).abs() < 1e-3, "{m:?}");
     let (s, total) = route_progress(&sc, [w.x[0], w.y[0]]);
     assert!((total - 40.0).abs() < 1e-3 && (s - 21.12).abs() < 0.01, "{s} / {total}");
+}
+
+#[test]
+fn progress_counts_from_where_the_ego_started() {
+    // The same stop as above from a start shifted 10 m forward along the route (an ego start
+    // offset): it stops at 31.12 m, but only 21.12 m of that is progress, over the 28 m from its
+    // start to where the goal counts: EP = 21.12 / 28 = 0.7543 (from the logged start it would
+    // have read 31.12 / 40 = 0.778, 10 m of it free).
+    let sc = scene(vec![far_goal(track(0.0, 0.0, 0.0, 5.0))], vec![far_edge()]);
+    let z = Perturbation::new(&[], EgoPerturbation { ds_m: 10.0, ..Default::default() }).unwrap();
+    let mut w = world(&sc, &z);
+    let x0 = w.x[0];
+    let m = run(&mut w, |w| if w.step_idx < 36 { coast() } else { brake(w) });
+    assert!((w.x[0] - x0 - 21.12).abs() < 0.01, "{}", w.x[0] - x0);
+    assert!((m.ep - 21.12 / 28.0).abs() < 1e-3, "{m:?}");
+}
+
+#[test]
+fn a_reached_goal_is_full_progress_by_the_distance_driven() {
+    // The goal 30 m along a 40 m route: the ego at 5 m/s enters its 2 m radius at 28 m.
+    let mut ego = track(0.0, 0.0, 0.0, 5.0);
+    ego.goal = Point { x: ego.position[70].x, y: ego.position[70].y, z: None };
+    let sc = scene(vec![ego], vec![far_edge()]);
+    let mut w = world(&sc, &Perturbation::ZERO);
+    let x0 = w.x[0];
+    let m = run(&mut w, |_| coast());
+    assert!(m.goal, "{m:?}");
+    let driven = w.x[0] - x0;
+    assert!(driven > 27.99 && driven < 28.6, "{driven}");
+    // 1 up to f32 rounding of the goal's position (the goal test is d < r).
+    assert!(m.ep > 0.9999, "{m:?}");
+    // Braking from step 47 (23.5 m) stops at 26.62 m, 1.4 m short of the radius: EP = 26.62 / 28.
+    let mut w = world(&sc, &Perturbation::ZERO);
+    let m = run(&mut w, |w| if w.step_idx < 47 { coast() } else { brake(w) });
+    assert!(!m.goal);
+    let driven = w.x[0] - x0;
+    assert!((m.ep - driven / 28.0).abs() < 1e-3 && m.ep < 1.0, "{m:?} after {driven} m");
 }
 
 #[test]

@@ -411,6 +411,23 @@ mod tests {
     }
 
     #[test]
+    fn a_road_edge_is_a_line_with_no_width() {
+        // Ours (ARCHITECTURE §4 gives each edge segment a 0.2 m wide box): the WOMD edge
+        // polyline is the boundary of the drivable area itself, so the ego is off-road when its
+        // box touches or crosses the line, not when it comes within 0.1 m of it. Edges at
+        // y = ±5.5; a 2 m wide box (the default car is 4.5 × 2) centred 4.45 m off the centre
+        // line ends 0.05 m short of the edge.
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5));
+        let (x, y) = (scene.objects.x[0] + 30.0, scene.objects.y[0]);
+        let (l, w) = (scene.objects.length[0], scene.objects.width[0]);
+        assert_eq!((l, w), (4.5, 2.0));
+        assert!(!touches_edge(&scene.map, &Obb::new(x, y + 4.45, 0.0, l, w)));
+        assert!(!touches_edge(&scene.map, &Obb::new(x, y - 4.45, 0.0, l, w)));
+        assert!(touches_edge(&scene.map, &Obb::new(x, y + 4.55, 0.0, l, w)));
+        assert!(touches_edge(&scene.map, &Obb::new(x, y - 4.55, 0.0, l, w)));
+    }
+
+    #[test]
     fn outside_drivable_is_beyond_a_road_edge() {
         // Road edges at y = ±5.5, one lane centreline at y = 0.
         let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5));

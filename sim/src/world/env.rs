@@ -513,6 +513,22 @@ impl World {
         self.advance(actions);
         self.detect_events();
         self.pay_ttc_shaping();
+        self.pay_timeout();
+    }
+
+    /// The time-out cost (`reward.timeout`, off by default): paid at the last step of the
+    /// episode by every agent still driving then.
+    pub fn pay_timeout(&mut self) {
+        let w = self.cfg.reward.timeout;
+        if w == 0.0 || self.step_idx < EPISODE_STEPS {
+            return;
+        }
+        for a in 0..self.agents.len() {
+            if !self.done[a] {
+                self.reward[a] += w;
+                self.episode_return[a] += w;
+            }
+        }
     }
 
     /// TTC shaping (`reward.ttc_violation`, off by default): −w for every agent still driving
@@ -835,6 +851,19 @@ mod tests {
         let (r2, g2, _) = run(shaped, -4.0);
         assert!(!g2);
         assert!((r2 - 2.0 * 12.5 / 80.0).abs() < 1e-3, "{r2}");
+    }
+
+    #[test]
+    fn the_timeout_cost_is_paid_once_by_an_ego_that_runs_out_of_time() {
+        let cost = RewardConfig { timeout: -1.0, ..RewardConfig::default() };
+        // Braking to a stop after 12.5 m: the episode runs its 80 steps, and the last one pays.
+        let (r, g, k) = run(cost, -4.0);
+        assert!(!g && k == EPISODE_STEPS, "goal {g} at step {k}");
+        assert_eq!(r, -1.0);
+        // Holding 10 m/s the goal ends the episode at step 79: nothing to pay.
+        let (r, g, k) = run(cost, 0.0);
+        assert!(g && k == 79);
+        assert_eq!(r, 0.5);
     }
 
     #[test]
