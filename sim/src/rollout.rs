@@ -165,8 +165,7 @@ pub fn run_rollout(cfg: SimConfig, init: &EpisodeInit, policy: PolicyKind, seed:
     let start_objects = present_objects(&w, ego);
     let start_threat = step_threat(&w, &tcfg);
     let start_ttc_failed_by = ttc_offender(&w, ego).map(|j| j as u32);
-    let (_, route_start_s) = metrics.progress(&w.scene, [w.x[ego], w.y[ego]]);
-    let route_target_s = metrics.route_target();
+    let (route_start_s, route_target_s) = metrics.route_ends();
     let mut steps: Vec<StepLog> = Vec::new();
     let mut c_series = vec![start_threat.c_t];
     let mut ttc_failed_at = start_ttc_failed_by.map(|_| 0);

@@ -298,9 +298,10 @@ impl MetricsTracker {
         }
     }
 
-    /// Route arc length of the point where the ego's goal counts as reached, m.
-    pub fn route_target(&self) -> f32 {
-        self.route_target
+    /// Route arc lengths (m) of the ego's start and of the point where its goal counts as
+    /// reached: EP's ends.
+    pub fn route_ends(&self) -> (f32, f32) {
+        (self.route_start, self.route_target)
     }
 
     /// EP for the ego at `p` (see the module docs), and the route arc length of `p`.
