@@ -39,6 +39,8 @@ x-worker: &worker
   depends_on: [coordinator]
   environment:
     RUST_LOG: "${RUST_LOG:-info}"
+    # The run's bearer token, from the shell or deploy/.env (TPSP_TOKEN=…); empty: none.
+    TPSP_TOKEN: "${TPSP_TOKEN:-}"
 
 services:
   coordinator:
@@ -48,6 +50,8 @@ services:
     # (it holds the run's state in memory; `--resume` is the way to continue), so compose does
     # not restart it. It stops on SIGINT (Ctrl-C), which it handles gracefully.
     restart: "no"
+    environment:
+      TPSP_TOKEN: "${TPSP_TOKEN:-}"
     stop_signal: SIGINT
     stop_grace_period: 60s
     command:

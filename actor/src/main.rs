@@ -361,6 +361,8 @@ fn episode_summary(f: &FinishedEpisode, scene_id: &str, version: u64) -> v1::Epi
 const STOP_NOTICE_WAIT: Duration = Duration::from_secs(5);
 
 fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
+    // Under `coordinator up`: stop if the coordinator dies.
+    tpsp_proto::lifetime::exit_with_parent("actor");
     // A runtime thread of its own: tonic's connection tasks must run while the sim loop works.
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let mut client: CoordinatorClient = rt.block_on(connect(&args.coordinator, Duration::from_secs(60)))?;
@@ -407,7 +409,11 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let buffer_cfg = cfg.buffer.clone();
     let source = Arc::new(SceneSource::parse(&cfg.run.scenes).context("run.scenes")?);
     {
-        let (stop, client, worker_id, lease) = (stop.clone(), client.clone(), join.worker_id, join.lease_ms);
+        let (stop, client, lease) = (stop.clone(), client.clone(), join.lease_ms);
+        // The id changes when a lapsed lease joins again (below).
+        let member = Arc::new(AtomicU64::new(join.worker_id));
+        let worker_id = join.worker_id;
+        let rejoin = v1::JoinRequest { role: v1::Role::Actor as i32, name: args.name.clone(), ..Default::default() };
         let source = source.clone();
         let (cur_version, perturber_addr) = (cur_version.clone(), perturber_addr.clone());
         let handle = rt.handle().clone();
@@ -416,9 +422,11 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                 let mut hb = client.clone();
                 let stop_hb = stop.clone();
                 let addr_hb = perturber_addr.clone();
+                let member_hb = member.clone();
                 tokio::spawn(async move {
                     loop {
                         tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
+                        let worker_id = member_hb.load(Ordering::SeqCst);
                         match hb.heartbeat(v1::HeartbeatRequest { worker_id }).await {
                             Ok(r) => {
                                 let r = r.into_inner();
@@ -427,6 +435,16 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                                 }
                                 *addr_hb.lock().unwrap_or_else(|p| p.into_inner()) = r.perturber_addr;
                             }
+                            // The lease lapsed (the actor was stopped, or the coordinator
+                            // restarted): join again under the same name.
+                            Err(e) if e.code() == tonic::Code::NotFound => match hb.join(rejoin.clone()).await {
+                                Ok(j) => {
+                                    let id = j.into_inner().worker_id;
+                                    member_hb.store(id, Ordering::SeqCst);
+                                    tracing::warn!(worker_id = id, "lease lapsed; joined again");
+                                }
+                                Err(e) => tracing::warn!("joining again: {e}"),
+                            },
                             Err(e) => tracing::warn!("heartbeat: {e}"),
                         }
                     }
@@ -446,8 +464,10 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                     async move { Ok(sent) }
                 }));
                 let mut rep_client = client.clone();
+                let member_rep = member.clone();
                 tokio::spawn(async move {
                     while let Some((episodes, env_steps)) = report_rx.recv().await {
+                        let worker_id = member_rep.load(Ordering::SeqCst);
                         if let Err(e) = rep_client
                             .report_episodes(v1::ReportEpisodesRequest { worker_id, episodes, env_steps })
                             .await
@@ -461,6 +481,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                 let sim_cfg = cfg.sim;
                 while !stop.load(Ordering::SeqCst) {
                     let policy_version = cur_version.load(Ordering::SeqCst);
+                    let worker_id = member.load(Ordering::SeqCst);
                     let reply = sc
                         .sample_scenes(v1::SampleScenesRequest { worker_id, count: prefetch as u32, policy_version })
                         .await;
@@ -594,7 +615,14 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                     tracing::info!("last chunk not delivered while stopping: {e}");
                     break;
                 }
-                return Err(e.into());
+                // The learner went away mid-run (it died, and its supervisor restarts it): the
+                // chunk is lost, and the next one waits up to the handshake's timeout for the
+                // learner to subscribe again. Before, the actor exited here, so one learner
+                // restart (about 9 s) also restarted every actor.
+                if !matches!(e, tpsp_proto::shm::ShmError::NotDelivered { .. }) {
+                    return Err(e.into());
+                }
+                tracing::warn!("{e}: the learner is not subscribed (restarting?); the chunk is dropped");
             }
         }
         seq += 1;

@@ -255,6 +255,43 @@ fn run() -> Result<()> {
     }
 }
 
+/// Open the run's scene source and check every scene file of a `dir:` source (generated
+/// scenes are valid by construction): each bad file is named with its error, and the run
+/// refuses to start, unless `run.skip_bad_scenes` is set, which leaves them out of sampling
+/// with a count. Returns the source and the indices left out.
+fn open_scenes(cfg: &RunConfig) -> Result<(Arc<SceneSource>, Vec<usize>)> {
+    let source = SceneSource::parse(&cfg.run.scenes).context("run.scenes")?;
+    let n = source.len();
+    let t = Instant::now();
+    let bad = source.check_files();
+    if t.elapsed() > Duration::from_secs(2) {
+        eprintln!("coordinator: checked {n} scene files in {:.1} s", t.elapsed().as_secs_f64());
+    }
+    if bad.is_empty() {
+        return Ok((Arc::new(source), Vec::new()));
+    }
+    let list: Vec<String> = bad.iter().map(|(_, e)| format!("  {e}")).collect();
+    if !cfg.run.skip_bad_scenes || bad.len() == n {
+        bail!(
+            "run.scenes {}: {} of {n} scene files do not load{}:\n{}",
+            cfg.run.scenes,
+            bad.len(),
+            if cfg.run.skip_bad_scenes {
+                " (all of them)"
+            } else {
+                "; fix them, or --set run.skip_bad_scenes=true to leave them out"
+            },
+            list.join("\n")
+        );
+    }
+    eprintln!(
+        "coordinator: run.skip_bad_scenes: {} of {n} scene files do not load and are left out:\n{}",
+        bad.len(),
+        list.join("\n")
+    );
+    Ok((Arc::new(source), bad.into_iter().map(|(i, _)| i).collect()))
+}
+
 fn resolve_config(
     config: Option<&Path>,
     resume: Option<&Path>,
@@ -307,16 +344,42 @@ async fn up(
             PathBuf::from("runs").join(format!("{}-{t}", cfg.run.name))
         }
     };
-    let rundir = RunDir::create(&root, &cfg.to_toml(), resume.is_some())
-        .with_context(|| format!("creating the run directory {}", root.display()))?;
-    let run_id = format!("{}-{}", cfg.run.name, std::process::id());
-    let source = Arc::new(SceneSource::parse(&cfg.run.scenes).context("run.scenes")?);
+    // Everything that can refuse the start comes before the run directory exists, so a failed
+    // start leaves nothing behind (the same command then does not say it "already holds a run").
+    let (source, skipped) = open_scenes(&cfg)?;
     let listen: SocketAddr = cfg.coordinator.addr.parse().context("coordinator.addr")?;
     let (listener, bound) =
         tpsp_coordinator::server::bind(listen).await.with_context(|| format!("binding {listen}"))?;
     cfg.coordinator.addr = bound.to_string();
+    let http_listener = if cfg.coordinator.http_addr.is_empty() {
+        None
+    } else {
+        let want: SocketAddr = cfg.coordinator.http_addr.parse().context("coordinator.http_addr")?;
+        Some(
+            tokio::net::TcpListener::bind(want)
+                .await
+                .with_context(|| format!("binding coordinator.http_addr {want}"))?,
+        )
+    };
+    let rundir = RunDir::create(&root, &cfg.to_toml(), resume.is_some())
+        .with_context(|| format!("creating the run directory {}", root.display()))?;
+    let run_id = format!("{}-{}", cfg.run.name, std::process::id());
     let budget = cfg.run.env_steps;
     let mut core = Core::new(cfg.clone(), run_id.clone(), source, Some(rundir.clone()));
+    core.exclude_scenes(&skipped);
+    let resumed = if resume.is_some() {
+        let p = rundir.resume_point().with_context(|| format!("reading {}/metrics.csv", root.display()))?;
+        if p.version > 0 {
+            eprintln!(
+                "coordinator: resuming after version {} at {} env steps ({} episodes, {:.0} s)",
+                p.version, p.env_steps, p.episodes, p.elapsed_s
+            );
+        }
+        core.resume_from(p);
+        p.env_steps
+    } else {
+        0
+    };
     if cfg.perturber.enabled {
         let path = rundir.root.join(tpsp_coordinator::buffer::BUFFER_LOG_FILE);
         let (buffer, report) = tpsp_coordinator::buffer::SceneBuffer::recover(&path, cfg.buffer.capacity as usize)
@@ -337,11 +400,7 @@ async fn up(
     eprintln!("coordinator: run {run_id} serving on {bound}; run directory {}", root.display());
     // Prometheus /metrics beside the gRPC port (empty coordinator.http_addr: off).
     let (http_stop_tx, http_stop_rx) = tokio::sync::oneshot::channel::<()>();
-    if !cfg.coordinator.http_addr.is_empty() {
-        let want: SocketAddr = cfg.coordinator.http_addr.parse().context("coordinator.http_addr")?;
-        let l = tokio::net::TcpListener::bind(want)
-            .await
-            .with_context(|| format!("binding coordinator.http_addr {want}"))?;
+    if let Some(l) = http_listener {
         let at = l.local_addr()?;
         std::fs::write(root.join("http_addr"), format!("{at}\n")).ok();
         eprintln!("coordinator: status page on http://{at}/ (Prometheus metrics on http://{at}/metrics)");
@@ -364,7 +423,7 @@ async fn up(
         let coord = format!("http://{bound}");
         // candle's element-wise thread pool competes with ours on small machines, and glibc's
         // mmap threshold makes every fresh tensor buffer page-fault (policy/ measurements).
-        let env: Vec<(String, String)> = [
+        let mut env: Vec<(String, String)> = [
             ("CANDLE_NUM_THREADS", "1"),
             ("MALLOC_MMAP_THRESHOLD_", "33554432"),
             ("MALLOC_TRIM_THRESHOLD_", "4294967295"),
@@ -373,6 +432,12 @@ async fn up(
         .filter(|(k, _)| std::env::var_os(k).is_none())
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .collect();
+        // Children stop when this process dies (tpsp_proto::lifetime), and get the run's token
+        // in their environment, never on a command line or in config.toml.
+        env.push((tpsp_proto::lifetime::PARENT_PID_ENV.into(), std::process::id().to_string()));
+        if let Some(t) = cfg.effective_token() {
+            env.push((tpsp_proto::config::TOKEN_ENV.into(), t));
+        }
         let mut specs = vec![ChildSpec {
             role: "learner".into(),
             id: 0,
@@ -509,8 +574,10 @@ async fn up(
                 (r.collision_at_fault, r.ppo.map(|p| p.entropy))
             };
             let elapsed = run_started.elapsed().as_secs_f64();
-            let eta = if st.env_steps > 0 && st.env_steps < budget {
-                format!("{:.0} s", elapsed * (budget - st.env_steps) as f64 / st.env_steps as f64)
+            // From this process's own pace (a resumed run's earlier steps took no time here).
+            let done_here = st.env_steps.saturating_sub(resumed);
+            let eta = if done_here > 0 && st.env_steps < budget {
+                format!("{:.0} s", elapsed * (budget - st.env_steps) as f64 / done_here as f64)
             } else {
                 "-".into()
             };

@@ -220,6 +220,18 @@ pub struct RunDir {
     tb: Option<Arc<Mutex<EventWriter>>>,
 }
 
+/// Where a run's `metrics.csv` stopped ([`RunDir::resume_point`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ResumePoint {
+    /// The last version with a row.
+    pub version: u64,
+    pub env_steps: u64,
+    pub km: f64,
+    /// Episodes over every row.
+    pub episodes: u64,
+    pub elapsed_s: f64,
+}
+
 impl RunDir {
     /// Create (or reopen, with `resume`) `root` and its sub-folders.
     pub fn create(root: &Path, config_toml: &str, resume: bool) -> std::io::Result<RunDir> {
@@ -278,6 +290,29 @@ impl RunDir {
             }
         }
         Ok(())
+    }
+
+    /// Where a resumed run's `metrics.csv` stopped, after cutting a torn last line (a
+    /// coordinator killed mid-append): the counters the resumed coordinator continues.
+    pub fn resume_point(&self) -> std::io::Result<ResumePoint> {
+        let path = self.root.join("metrics.csv");
+        let torn = tpsp_proto::lifetime::drop_torn_tail(&path)?;
+        if torn > 0 {
+            tracing::warn!("{}: dropped a torn last line ({torn} bytes)", path.display());
+        }
+        let rows = Self::read_metrics(&path)?;
+        let col = |name: &str| METRICS_COLUMNS.iter().position(|c| *c == name);
+        let get = |row: &[Option<f64>], name: &str| col(name).and_then(|i| row.get(i).copied().flatten());
+        let Some(last) = rows.iter().rev().find(|r| get(r, "version").is_some()) else {
+            return Ok(ResumePoint::default());
+        };
+        Ok(ResumePoint {
+            version: get(last, "version").unwrap_or(0.0) as u64,
+            env_steps: get(last, "env_steps").unwrap_or(0.0) as u64,
+            km: get(last, "km").unwrap_or(0.0),
+            episodes: rows.iter().filter_map(|r| get(r, "episodes")).sum::<f64>() as u64,
+            elapsed_s: get(last, "elapsed_s").unwrap_or(0.0),
+        })
     }
 
     /// Read `metrics.csv` back (for plots and resume): one `Vec<Option<f64>>` per row, in

@@ -27,14 +27,24 @@ pub async fn serve(
 ) -> anyhow::Result<()> {
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<CoordinatorServer<CoordinatorService>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(tpsp_proto::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // Reflection names only what this server serves (the descriptor set also holds
+    // tpsp.v1.Perturber, which the perturber serves), in both protocol versions: older grpcurl
+    // and other clients ask v1alpha.
+    let reflection = |version: &str| {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(tpsp_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .with_service_name("tpsp.v1.Coordinator")
+            .with_service_name("grpc.health.v1.Health")
+            .with_service_name(format!("grpc.reflection.{version}.ServerReflection"))
+    };
+    let (reflection_v1, reflection_v1alpha) = (reflection("v1").build_v1()?, reflection("v1alpha").build_v1alpha()?);
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     Server::builder()
         .layer(RpcMetricsLayer(metrics))
         .add_service(health_service)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(CoordinatorServer::new(svc).max_decoding_message_size(8 << 20))
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;

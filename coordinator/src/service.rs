@@ -2,7 +2,7 @@
 //! converted and checked at the boundary; bad input gets `INVALID_ARGUMENT` naming the field.
 //! Mutating calls need `authorization: Bearer <token>` when a token is configured.
 
-use crate::state::{Core, MAX_SNAPSHOT_BYTES, Snapshot};
+use crate::state::{Core, MAX_SNAPSHOT_BYTES, MemberError, Snapshot};
 use std::pin::Pin;
 use std::sync::{Arc, Mutex, MutexGuard};
 use tokio::sync::watch;
@@ -37,7 +37,7 @@ pub fn run_id_hash(run_id: &str) -> u64 {
 
 impl CoordinatorService {
     pub fn new(core: Core) -> CoordinatorService {
-        let token = Some(core.cfg.coordinator.token.clone()).filter(|t| !t.is_empty());
+        let token = core.cfg.effective_token();
         let run_id_hash = run_id_hash(&core.run_id);
         let (policy_tx, _) = watch::channel(v1::PolicyVersion { version: 0, env_steps: 0 });
         CoordinatorService { core: Arc::new(Mutex::new(core)), token, run_id_hash, policy_tx: Arc::new(policy_tx) }
@@ -78,7 +78,8 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         }
         let info = JoinInfo::try_from(r)?;
         let mut c = self.core();
-        let id = c.join(info.role.into(), info.name.clone(), info.advertise_addr.clone());
+        let id =
+            c.join(info.role.into(), info.name.clone(), info.advertise_addr.clone()).map_err(Status::already_exists)?;
         if let Some(m) = c.members.get_mut(&id) {
             m.peer = peer;
         }
@@ -126,6 +127,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         if let Some(p) = &first.ppo {
             check_ppo_stats(p)?;
         }
+        self.core().check_member(first.worker_id, v1::Role::Learner).map_err(member_status)?;
         let (version, env_steps, total, ppo) = (first.version, first.env_steps, first.total_bytes, first.ppo);
         let mut bytes = Vec::with_capacity(first.total_bytes as usize);
         let mut chunk = Some(first);
@@ -142,6 +144,12 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         if bytes.len() as u64 != total {
             return Err(Status::invalid_argument(format!("total_bytes: announced {total}, received {}", bytes.len())));
         }
+        // Every actor and the perturber load what is accepted here: parse it first (a garbage
+        // snapshot used to crash-loop the learner that fetched it back, and end the run).
+        let layout = self.core().cfg.sim.obs;
+        let bytes = tokio::task::spawn_blocking(move || check_snapshot(bytes, version, &layout))
+            .await
+            .map_err(|e| Status::internal(format!("snapshot check: {e}")))??;
         let mut c = self.core();
         c.publish(Snapshot { version, env_steps, bytes: Arc::new(bytes), ppo }).map_err(Status::invalid_argument)?;
         drop(c);
@@ -182,6 +190,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
                     data: d.to_vec(),
                     env_steps: snap.env_steps,
                     ppo: None,
+                    worker_id: 0,
                 })
             })
             .collect();
@@ -206,6 +215,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
     ) -> Result<Response<v1::SampleScenesReply>, Status> {
         self.authorize(&req)?;
         let r = SampleRequest::try_from(req.into_inner())?;
+        self.core().check_member(r.worker_id, v1::Role::Actor).map_err(member_status)?;
         let scenes = self.core().sample(r.count).map_err(Status::internal)?;
         Ok(Response::new(v1::SampleScenesReply { scenes }))
     }
@@ -225,6 +235,8 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let mut c = self.core();
+        c.check_member(r.worker_id, v1::Role::Actor).map_err(member_status)?;
+        c.check_report(&episodes, r.env_steps).map_err(Status::invalid_argument)?;
         c.report(&episodes, r.env_steps);
         Ok(Response::new(v1::ReportEpisodesReply { accepted: episodes.len() as u64 }))
     }
@@ -232,9 +244,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
     async fn push_buffer(&self, req: Request<v1::PushBufferRequest>) -> Result<Response<v1::PushBufferReply>, Status> {
         self.authorize(&req)?;
         let r = req.into_inner();
-        if r.worker_id == 0 {
-            return Err(Status::invalid_argument("worker_id: must be set (the id Join returned)"));
-        }
+        self.core().check_member(r.worker_id, v1::Role::Perturber).map_err(member_status)?;
         let (num_scenes, zmax) = {
             let c = self.core();
             (c.source_len() as u64, c.cfg.perturber.z_max)
@@ -252,6 +262,12 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         if let Some(s) = &r.stats {
             check_perturber_stats(s).map_err(|e| Status::invalid_argument(format!("stats.{e}")))?;
         }
+        // Every object a z names must be in its scene (an index of 10⁹ used to be stored in B,
+        // and every actor that drew it failed to apply it).
+        let source = self.core().source();
+        let entries = tokio::task::spawn_blocking(move || check_objects(entries, &source))
+            .await
+            .map_err(|e| Status::internal(format!("candidate check: {e}")))??;
         let mut c = self.core();
         let accepted = c.push_buffer(entries, r.stats);
         let buffer_size = c.buffer.as_ref().map_or(0, |b| b.len() as u64);
@@ -273,6 +289,50 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         let ticks = tokio_stream::wrappers::IntervalStream::new(tokio::time::interval(interval));
         Ok(Response::new(Box::pin(ticks.map(move |_| Ok(this.core().stats())))))
     }
+}
+
+/// The status of a refused caller: `INVALID_ARGUMENT` for a missing id, `NOT_FOUND` for one that
+/// is not a live member (it must join again), `PERMISSION_DENIED` for the wrong role.
+fn member_status(e: MemberError) -> Status {
+    match e {
+        MemberError::Unset => Status::invalid_argument(e.to_string()),
+        MemberError::Unknown(_) => Status::not_found(e.to_string()),
+        MemberError::WrongRole { .. } => Status::permission_denied(e.to_string()),
+    }
+}
+
+/// Parse a published snapshot as a policy of the run's observation layout, and check that it
+/// says it is the version it was published as.
+fn check_snapshot(bytes: Vec<u8>, version: u64, layout: &tpsp_sim::ObsLayout) -> Result<Vec<u8>, Status> {
+    let (_, meta) = tpsp_policy::Policy::from_snapshot(&bytes, layout, &candle_core::Device::Cpu)
+        .map_err(|e| Status::invalid_argument(format!("data: not a policy snapshot of this run: {e:#}")))?;
+    if meta.policy_version != version {
+        return Err(Status::invalid_argument(format!(
+            "data: the snapshot holds version {}, published as {version}",
+            meta.policy_version
+        )));
+    }
+    Ok(bytes)
+}
+
+/// Check that each candidate's perturbed objects exist in its scene.
+fn check_objects(
+    entries: Vec<crate::buffer::BufferEntry>,
+    source: &tpsp_sim::source::SceneSource,
+) -> Result<Vec<crate::buffer::BufferEntry>, Status> {
+    for (i, e) in entries.iter().enumerate() {
+        let scene = source
+            .get(e.scene_index as usize)
+            .map_err(|err| Status::failed_precondition(format!("candidates[{i}].scene_index: {err}")))?;
+        let n = scene.objects.num_objects;
+        if let Some((k, o)) = e.z.objects().iter().enumerate().find(|(_, o)| o.obj as usize >= n) {
+            return Err(Status::invalid_argument(format!(
+                "candidates[{i}].z.objects[{k}].obj: {} is not an object of {} ({n} objects)",
+                o.obj, e.scene_id
+            )));
+        }
+    }
+    Ok(entries)
 }
 
 /// A checked buffer candidate.

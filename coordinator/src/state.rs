@@ -3,6 +3,7 @@
 //! The gRPC service ([`crate::service`]) is a thin layer over it.
 
 use crate::buffer::{BufferEntry, BufferLog, SceneBuffer};
+use crate::http::role_name;
 use crate::rundir::{MetricsRow, PerturberRow, RunDir};
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
@@ -25,6 +26,19 @@ pub struct Member {
     /// The address the worker's Join came from (its host, as this coordinator sees it).
     pub peer: Option<String>,
     pub joined: Instant,
+    /// The address a perturber serves on (its Join's `advertise_addr`).
+    pub addr: Option<String>,
+}
+
+/// Why a caller may not make a call (see [`Core::check_member`]).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum MemberError {
+    #[error("worker_id: must be set (the id Join returned)")]
+    Unset,
+    #[error("worker_id: {0} is not a live member of this run (its lease lapsed, or it never joined); join again")]
+    Unknown(u64),
+    #[error("worker_id: {id} joined as {is}; this call is for the {want} role")]
+    WrongRole { id: u64, is: &'static str, want: &'static str },
 }
 
 #[derive(Clone, Debug)]
@@ -103,6 +117,38 @@ impl PerturberAgg {
     }
 }
 
+/// What one actor report can physically hold (see [`Core::check_report`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReportBounds {
+    pub max_env_steps: u64,
+    pub max_length: u64,
+    pub max_abs_return: f64,
+    pub max_km: f64,
+}
+
+/// A speed no ego reaches in an episode (m/s): it starts at a logged or perturbed speed and
+/// gains at most 4 m/s² × 8 s.
+pub const MAX_PLAUSIBLE_SPEED_MPS: f64 = 100.0;
+
+impl ReportBounds {
+    pub fn of(cfg: &RunConfig) -> ReportBounds {
+        use tpsp_sim::world::env::{EPISODE_STEPS, GOAL_PROGRESS_MIN_SCALE_M};
+        let l = EPISODE_STEPS as f64;
+        let rw = &cfg.sim.reward;
+        let reach_m = l * tpsp_sim::scene::DT_S as f64 * MAX_PLAUSIBLE_SPEED_MPS;
+        let per_step = (rw.per_step.abs() + rw.off_road.abs() + rw.ttc_violation.abs()) as f64;
+        let once = (rw.collision.abs() + rw.goal.abs() + rw.timeout.abs()) as f64;
+        // The progress shaping sums to goal_progress · (d_0 − d_end)/d_0, d_0 ≥ its floor.
+        let shaping = rw.goal_progress.abs() as f64 * (1.0 + reach_m / GOAL_PROGRESS_MIN_SCALE_M as f64);
+        ReportBounds {
+            max_env_steps: cfg.actor.num_envs as u64 * cfg.actor.chunk_steps as u64,
+            max_length: EPISODE_STEPS as u64,
+            max_abs_return: l * per_step + once + shaping,
+            max_km: reach_m / 1000.0,
+        }
+    }
+}
+
 /// Mutable coordinator state (behind one mutex; every operation is short).
 #[derive(Debug)]
 pub struct Core {
@@ -113,6 +159,8 @@ pub struct Core {
     pub members: HashMap<u64, Member>,
     pub policies: BTreeMap<u64, Snapshot>,
     source: Arc<SceneSource>,
+    /// The indices of D that sampling draws from, when some are left out.
+    usable: Option<Vec<u32>>,
     rng: Rng,
     /// Episodes since the last version, and of the version before it (the one shown in stats).
     agg: EpisodeAgg,
@@ -120,6 +168,9 @@ pub struct Core {
     pub env_steps: u64,
     pub km: f64,
     pub episodes_total: u64,
+    /// The last version of a resumed run's `metrics.csv` (0 for a new run): the first version
+    /// published after a resume must be newer.
+    pub resumed_version: u64,
     version_started: Instant,
     version_env_steps: u64,
     rundir: Option<RunDir>,
@@ -183,12 +234,14 @@ impl Core {
             members: HashMap::new(),
             policies: BTreeMap::new(),
             source,
+            usable: None,
             rng: Rng::stream(seed, 0xC00D),
             agg: EpisodeAgg::default(),
             last_row: MetricsRow::default(),
             env_steps: 0,
             km: 0.0,
             episodes_total: 0,
+            resumed_version: 0,
             version_started: Instant::now(),
             version_env_steps: 0,
             rundir,
@@ -201,6 +254,32 @@ impl Core {
             drawn_from_buffer: 0,
             drawn_from_data: 0,
             history: History::default(),
+        }
+    }
+
+    /// Continue a resumed run's counters where its `metrics.csv` stopped: env steps (and so the
+    /// λ and p_B schedules and the budget), km, episodes, the elapsed time, and the version the
+    /// next publish must pass. Without it a resumed run counted from 0 again.
+    pub fn resume_from(&mut self, p: crate::rundir::ResumePoint) {
+        self.env_steps = p.env_steps;
+        self.version_env_steps = p.env_steps;
+        self.km = p.km;
+        self.episodes_total = p.episodes;
+        self.resumed_version = p.version;
+        let elapsed = std::time::Duration::from_secs_f64(p.elapsed_s.max(0.0));
+        self.started = Instant::now().checked_sub(elapsed).unwrap_or(self.started);
+    }
+
+    /// Leave scenes of D out of sampling (`run.skip_bad_scenes`: files that do not load).
+    /// Leaving out every scene is refused by the caller; here it is ignored.
+    pub fn exclude_scenes(&mut self, bad: &[usize]) {
+        if bad.is_empty() {
+            return;
+        }
+        let bad: std::collections::HashSet<usize> = bad.iter().copied().collect();
+        let usable: Vec<u32> = (0..self.source.len()).filter(|i| !bad.contains(i)).map(|i| i as u32).collect();
+        if !usable.is_empty() {
+            self.usable = Some(usable);
         }
     }
 
@@ -247,17 +326,52 @@ impl Core {
         out.accepted.len() as u64
     }
 
-    pub fn join(&mut self, role: v1::Role, name: String, addr: Option<String>) -> u64 {
+    /// Admit a worker. A run has one learner and one perturber: a Join for either role under
+    /// another name while one is live is refused (a restarted worker joins under its old name
+    /// and replaces its entry; a lapsed one expires after its lease). Without this any local
+    /// process could take over the perturber's address and stop every perturbation.
+    pub fn join(&mut self, role: v1::Role, name: String, addr: Option<String>) -> Result<u64, String> {
+        if matches!(role, v1::Role::Learner | v1::Role::Perturber)
+            && let Some((id, m)) = self.members.iter().find(|(_, m)| m.role == role && m.name != name)
+        {
+            return Err(format!(
+                "role: this run already has a live {} ({:?}, worker {id}); one per run (a restarted worker joins under its old name)",
+                role_name(role),
+                m.name
+            ));
+        }
         // A restarted worker re-joins under the same name: drop its old entry.
         self.members.retain(|_, m| !(m.name == name && m.role == role));
         let id = self.next_worker;
         self.next_worker += 1;
-        if role == v1::Role::Perturber {
-            self.perturber_addr = addr;
-        }
         let now = Instant::now();
-        self.members.insert(id, Member { role, name, last_seen: now, peer: None, joined: now });
-        id
+        self.members.insert(id, Member { role, name, last_seen: now, peer: None, joined: now, addr });
+        self.refresh_perturber_addr();
+        Ok(id)
+    }
+
+    /// The live perturber's address, from its member entry (so it goes when that entry does).
+    fn refresh_perturber_addr(&mut self) {
+        self.perturber_addr = self
+            .members
+            .values()
+            .filter(|m| m.role == v1::Role::Perturber && m.addr.is_some())
+            .max_by_key(|m| m.joined)
+            .and_then(|m| m.addr.clone());
+    }
+
+    /// Is `id` a live member with role `want`?
+    pub fn check_member(&self, id: u64, want: v1::Role) -> Result<(), MemberError> {
+        if id == 0 {
+            return Err(MemberError::Unset);
+        }
+        match self.members.get(&id) {
+            None => Err(MemberError::Unknown(id)),
+            Some(m) if m.role != want => {
+                Err(MemberError::WrongRole { id, is: role_name(m.role), want: role_name(want) })
+            }
+            Some(_) => Ok(()),
+        }
     }
 
     /// Renew a lease; false when the worker is unknown (it must re-join).
@@ -275,9 +389,7 @@ impl Core {
     pub fn expire(&mut self) {
         let lease = std::time::Duration::from_millis(self.cfg.coordinator.lease_ms as u64);
         self.members.retain(|_, m| m.last_seen.elapsed() <= lease);
-        if !self.members.values().any(|m| m.role == v1::Role::Perturber) {
-            self.perturber_addr = None;
-        }
+        self.refresh_perturber_addr();
     }
 
     /// The latest `metrics.csv` row that had episodes to speak for.
@@ -289,11 +401,25 @@ impl Core {
         self.policies.keys().next_back().copied().unwrap_or(0)
     }
 
-    /// Store a new snapshot; closes the metrics row of the previous version.
+    /// Store a new snapshot; closes the metrics row of the previous version. Versions go up by
+    /// exactly one (the first after a start or a resume may be any newer one: a learner resumes
+    /// from its checkpoint), and env steps never go back.
     pub fn publish(&mut self, snap: Snapshot) -> Result<(), String> {
         let latest = self.latest_version();
-        if snap.version <= latest {
-            return Err(format!("version: {} is not newer than the latest {latest}", snap.version));
+        if snap.version <= latest.max(self.resumed_version) {
+            return Err(format!(
+                "version: {} is not newer than the latest {}",
+                snap.version,
+                latest.max(self.resumed_version)
+            ));
+        }
+        if latest > 0 && snap.version != latest + 1 {
+            return Err(format!("version: {} skips ahead; the next version is {}", snap.version, latest + 1));
+        }
+        if let Some(prev) = self.policies.get(&latest)
+            && snap.env_steps < prev.env_steps
+        {
+            return Err(format!("env_steps: {} is fewer than version {latest}'s {}", snap.env_steps, prev.env_steps));
         }
         if latest > 0 {
             // The update that made this snapshot trained on the latest version's samples.
@@ -395,7 +521,11 @@ impl Core {
                 self.drawn_from_buffer += 1;
                 continue;
             }
-            let idx = self.rng.below(n);
+            let idx = match &self.usable {
+                // Sampling is the same as without the check when every scene loads.
+                None => self.rng.below(n),
+                Some(u) => u[self.rng.below(u.len() as u64) as usize] as u64,
+            };
             let scene_id = self.source.id(idx as usize).map_err(|e| e.to_string())?;
             out.push(v1::SceneAssignment { scene_id, seed: self.rng.next_u64(), scene_index: idx, base: None });
             self.drawn_from_data += 1;
@@ -416,6 +546,46 @@ impl Core {
     /// Number of scenes in the run's source D.
     pub fn source_len(&self) -> usize {
         self.source.len()
+    }
+
+    /// Check an actor's report against what its envs can have produced since its last one:
+    /// at most `actor.num_envs × actor.chunk_steps` env steps (one chunk), episodes no longer
+    /// than the episode limit, whose lengths fit in those steps plus what each env carried in,
+    /// with a return and a distance within what the reward config and the dynamics allow.
+    pub fn check_report(&self, episodes: &[tpsp_proto::convert::EpisodeReport], env_steps: u64) -> Result<(), String> {
+        let b = ReportBounds::of(&self.cfg);
+        if env_steps > b.max_env_steps {
+            return Err(format!(
+                "env_steps: {env_steps} is more than one chunk of this run can hold ({} envs × {} steps = {})",
+                self.cfg.actor.num_envs, self.cfg.actor.chunk_steps, b.max_env_steps
+            ));
+        }
+        let mut steps = 0u64;
+        for (i, e) in episodes.iter().enumerate() {
+            if e.length as u64 > b.max_length {
+                return Err(format!("episodes[{i}].length: {} is longer than an episode ({})", e.length, b.max_length));
+            }
+            if e.episode_return.abs() as f64 > b.max_abs_return {
+                return Err(format!(
+                    "episodes[{i}].episode_return: {} is beyond what this run's rewards can pay (|R| ≤ {:.1})",
+                    e.episode_return, b.max_abs_return
+                ));
+            }
+            if e.km as f64 > b.max_km {
+                return Err(format!(
+                    "episodes[{i}].km: {} is farther than an episode can drive ({:.2} km)",
+                    e.km, b.max_km
+                ));
+            }
+            steps += e.length as u64;
+        }
+        let carried = self.cfg.actor.num_envs as u64 * b.max_length;
+        if steps > env_steps + carried {
+            return Err(format!(
+                "episodes: their lengths sum to {steps} steps, more than the {env_steps} reported plus {carried} carried in"
+            ));
+        }
+        Ok(())
     }
 
     pub fn report(&mut self, episodes: &[tpsp_proto::convert::EpisodeReport], env_steps: u64) {
@@ -579,5 +749,116 @@ mod tests {
         // A push without new reports keeps the last figures on show.
         c.push_buffer(vec![], Some(stats(40, 0.0)));
         assert_eq!(c.stats().perturber.unwrap().delta_xi_mean, 0.2);
+    }
+
+    fn episode(length: u32, ret: f32, km: f32) -> tpsp_proto::convert::EpisodeReport {
+        tpsp_proto::convert::EpisodeReport {
+            scene_id: "gen/cut_in/3".into(),
+            policy_version: 1,
+            episode_return: ret,
+            length,
+            collided: false,
+            off_road: false,
+            goal: true,
+            truncated: false,
+            nc: 1.0,
+            dac: 1.0,
+            ttc: 1.0,
+            ep: 1.0,
+            km,
+            at_fault: false,
+            collided_vru: false,
+            rear_ended: false,
+        }
+    }
+
+    #[test]
+    fn one_learner_and_one_perturber_per_run_and_roles_are_checked() {
+        let mut c = core(1000);
+        let l = c.join(v1::Role::Learner, "learner-0".into(), None).unwrap();
+        let p = c.join(v1::Role::Perturber, "perturber-0".into(), Some("http://127.0.0.1:9".into())).unwrap();
+        let a = c.join(v1::Role::Actor, "actor-0".into(), None).unwrap();
+        let a2 = c.join(v1::Role::Actor, "actor-1".into(), None).unwrap();
+        assert_ne!(a, a2, "actors are many");
+        // A second perturber under another name would take over the perturbations.
+        let e = c.join(v1::Role::Perturber, "evil".into(), Some("http://127.0.0.1:1".into())).unwrap_err();
+        assert!(e.contains("already has a live perturber"), "{e}");
+        assert_eq!(c.perturber_addr.as_deref(), Some("http://127.0.0.1:9"));
+        assert!(c.join(v1::Role::Learner, "learner-x".into(), None).is_err());
+        // A restart under the old name replaces the entry (and the address).
+        let p2 = c.join(v1::Role::Perturber, "perturber-0".into(), Some("http://127.0.0.1:10".into())).unwrap();
+        assert!(c.check_member(p, v1::Role::Perturber).is_err() && c.check_member(p2, v1::Role::Perturber).is_ok());
+        assert_eq!(c.perturber_addr.as_deref(), Some("http://127.0.0.1:10"));
+        assert_eq!(c.check_member(0, v1::Role::Actor), Err(MemberError::Unset));
+        assert_eq!(c.check_member(999, v1::Role::Actor), Err(MemberError::Unknown(999)));
+        assert!(matches!(c.check_member(a, v1::Role::Learner), Err(MemberError::WrongRole { is: "actor", .. })));
+        assert!(c.check_member(l, v1::Role::Learner).is_ok());
+        // The address goes with the member: once its lease lapses nothing points at it.
+        c.cfg.coordinator.lease_ms = 0;
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        c.expire();
+        assert_eq!(c.perturber_addr, None);
+        assert!(c.join(v1::Role::Perturber, "another".into(), None).is_ok(), "a lapsed one holds no slot");
+    }
+
+    #[test]
+    fn versions_go_up_by_one_and_a_resume_continues_the_counters() {
+        let snap = |version: u64, env_steps: u64| Snapshot { version, env_steps, bytes: Arc::new(vec![1]), ppo: None };
+        let mut c = core(1000);
+        c.publish(snap(1, 0)).unwrap();
+        assert!(c.publish(snap(1, 0)).unwrap_err().contains("not newer"));
+        assert!(c.publish(snap(3, 0)).unwrap_err().contains("next version is 2"));
+        c.publish(snap(2, 100)).unwrap();
+        assert!(c.publish(snap(3, 99)).unwrap_err().contains("env_steps"));
+        // A resumed coordinator holds no snapshot: any version past its metrics.csv is next.
+        let mut r = core(1000);
+        r.resume_from(crate::rundir::ResumePoint {
+            version: 40,
+            env_steps: 319_488,
+            km: 12.5,
+            episodes: 900,
+            elapsed_s: 30.0,
+        });
+        assert!(r.publish(snap(12, 0)).unwrap_err().contains("latest 40"));
+        r.publish(snap(41, 0)).unwrap();
+        assert_eq!((r.env_steps, r.episodes_total, r.km), (319_488, 900, 12.5));
+        assert!(r.started.elapsed().as_secs_f64() >= 30.0);
+        r.report(&[episode(80, 1.0, 0.1)], 2048);
+        assert_eq!(r.env_steps, 321_536, "counted on from where the run stopped");
+    }
+
+    #[test]
+    fn reports_are_held_to_what_the_actor_can_have_produced() {
+        let c = core(1000);
+        let chunk = c.cfg.actor.num_envs as u64 * c.cfg.actor.chunk_steps as u64;
+        let b = ReportBounds::of(&c.cfg);
+        assert_eq!(b.max_env_steps, chunk);
+        assert!(c.check_report(&[episode(80, 2.5, 0.1)], chunk).is_ok());
+        // ReportEpisodes with 2^63 env steps "finished" a run; 2.69e38 went into metrics.csv.
+        assert!(c.check_report(&[], 1 << 63).unwrap_err().starts_with("env_steps"));
+        assert!(c.check_report(&[episode(80, 2.69e38, 0.1)], chunk).unwrap_err().contains("episode_return"));
+        assert!(c.check_report(&[episode(80, 1.0, 50.0)], chunk).unwrap_err().contains("km"));
+        assert!(c.check_report(&[episode(500, 1.0, 0.1)], chunk).unwrap_err().contains("length"));
+        // 4,096 full-length episodes from one small report cannot have happened.
+        let many = vec![episode(80, 1.0, 0.1); 4096];
+        assert!(c.check_report(&many, 64).unwrap_err().starts_with("episodes"));
+        // The bound holds what the rewards can pay: 80 steps of every per-step cost, the
+        // one-off terms and the shaping (d_0 ≥ 10 m, at most 800 m driven).
+        let rw = &c.cfg.sim.reward;
+        let hand = 80.0 * (rw.per_step.abs() + rw.off_road.abs() + rw.ttc_violation.abs()) as f64
+            + (rw.collision.abs() + rw.goal.abs() + rw.timeout.abs()) as f64
+            + rw.goal_progress.abs() as f64 * (1.0 + 800.0 / 10.0);
+        assert!((b.max_abs_return - hand).abs() < 1e-3, "{} vs {hand}", b.max_abs_return);
+    }
+
+    #[test]
+    fn scenes_left_out_are_never_drawn() {
+        let mut c = core(1000);
+        c.cfg.buffer.p_end = 0.0;
+        let n = c.source_len();
+        c.exclude_scenes(&(0..n - 1).collect::<Vec<_>>());
+        for a in c.sample(64).unwrap() {
+            assert_eq!(a.scene_index as usize, n - 1);
+        }
     }
 }

@@ -35,6 +35,9 @@ spec:
           imagePullPolicy: Never
           command: [coordinator, up, --serve-only, --addr, "0.0.0.0:50061",
                  --config, /configs/cluster.toml, --run-dir, /runs/tpsp_cluster]
+          env:
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           ports:
             - {name: grpc, containerPort: 50061}
           readinessProbe:

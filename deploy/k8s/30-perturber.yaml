@@ -28,6 +28,8 @@ spec:
                  --run-dir, /runs/tpsp_cluster]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           ports:
             - {name: grpc, containerPort: 50062}
           readinessProbe:

@@ -34,6 +34,8 @@ spec:
                     --run-dir, /runs/tpsp_cluster]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "8", memory: 16Gi}
           volumeMounts:
@@ -46,6 +48,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-0, --id, "0"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -58,6 +62,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-1, --id, "1"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -70,6 +76,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-2, --id, "2"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -82,6 +90,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-3, --id, "3"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -94,6 +104,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-4, --id, "4"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -106,6 +118,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-5, --id, "5"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -118,6 +132,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-6, --id, "6"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -130,6 +146,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-7, --id, "7"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}

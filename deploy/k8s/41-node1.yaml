@@ -32,6 +32,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-8, --id, "8"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -44,6 +46,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-9, --id, "9"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -56,6 +60,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-10, --id, "10"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -68,6 +74,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-11, --id, "11"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -80,6 +88,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-12, --id, "12"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -92,6 +102,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-13, --id, "13"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -104,6 +116,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-14, --id, "14"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}
@@ -116,6 +130,8 @@ spec:
           command: [actor, run, --coordinator, "http://tpsp-coordinator:50061", --name, actor-15, --id, "15"]
           env:
             - {name: RUST_LOG, value: info}
+            - name: TPSP_TOKEN
+              valueFrom: {secretKeyRef: {name: tpsp-token, key: token, optional: true}}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {nvidia.com/gpu: 1}

@@ -1,13 +1,14 @@
 //! `learner`: joins the coordinator, subscribes to the run's trajectory chunks over iceoryx2,
-//! runs PPO on each batch and publishes every new policy version. Checkpoints every N versions
-//! and at the end, and resumes from the run directory's latest checkpoint.
+//! runs PPO on each batch and publishes every new policy version. Checkpoints every version
+//! (keeping every `checkpoint_every`-th and the newest), and resumes from the run directory's
+//! latest checkpoint, or from the coordinator's latest version when that is newer.
 
 use anyhow::{Context, Result};
 use candle_core::Device;
 use clap::Parser;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tpsp_learner::batcher::{Batcher, Returns};
 use tpsp_learner::ppo::{Batch, PpoConfig, update};
@@ -51,7 +52,11 @@ fn latest_checkpoint(dir: &Path) -> Option<u64> {
     std::fs::read_to_string(dir.join("latest")).ok()?.trim().parse().ok()
 }
 
-fn save_checkpoint(dir: &Path, policy: &Policy, opt: &AdamW, meta: &SnapshotMeta) -> Result<()> {
+/// Write checkpoint v: the policy, the optimizer moments, then `latest`. Every version is
+/// written, so a learner killed at any point resumes from the last version it published (a
+/// checkpoint is ~200 KB); versions that are not a multiple of `every` (nor the initial
+/// v1, kept for the before/after evaluation) are transient, and only the newest of them stays.
+fn save_checkpoint(dir: &Path, policy: &Policy, opt: &AdamW, meta: &SnapshotMeta, every: u64) -> Result<()> {
     let v = meta.policy_version;
     std::fs::write(dir.join(format!("policy-v{v}.safetensors")), policy.to_snapshot(meta)?)?;
     candle_core::safetensors::save(&opt.state_tensors()?, dir.join(format!("optim-v{v}.safetensors")))?;
@@ -59,11 +64,34 @@ fn save_checkpoint(dir: &Path, policy: &Policy, opt: &AdamW, meta: &SnapshotMeta
     let tmp = dir.join("latest.tmp");
     std::fs::write(&tmp, v.to_string())?;
     std::fs::rename(&tmp, dir.join("latest"))?;
-    tracing::info!(version = v, "checkpoint written");
+    if v % every.max(1) == 0 {
+        tracing::info!(version = v, "checkpoint written");
+    }
+    remove_transient(dir, v, every);
     Ok(())
 }
 
+/// The version of a checkpoint file name: `policy-v12.safetensors` → 12.
+fn checkpoint_version(name: &str) -> Option<u64> {
+    let rest = name.strip_prefix("policy-v").or_else(|| name.strip_prefix("optim-v"))?;
+    rest.strip_suffix(".safetensors")?.parse().ok()
+}
+
+/// Remove the transient checkpoints other than `newest` (see [`save_checkpoint`]).
+fn remove_transient(dir: &Path, newest: u64, every: u64) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(v) = name.to_str().and_then(checkpoint_version) else { continue };
+        if v != newest && v != 1 && v % every.max(1) != 0 {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
 fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
+    // Under `coordinator up`: stop (with a final checkpoint) if the coordinator dies.
+    tpsp_proto::lifetime::exit_with_parent("learner");
     // One runtime thread drives heartbeats while the main thread trains.
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let mut client: CoordinatorClient = rt.block_on(connect(&args.coordinator, Duration::from_secs(60)))?;
@@ -151,16 +179,27 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         version += 1;
     }
 
-    // Heartbeats on the runtime; `stop` is set when the coordinator says so.
+    // Heartbeats on the runtime; `stop` is set when the coordinator says so. A lapsed lease
+    // (the learner stalled, or the coordinator restarted) joins again under the same name.
     let stop = Arc::new(AtomicBool::new(false));
+    let worker_id = Arc::new(AtomicU64::new(join.worker_id));
     {
-        let (mut hb, stop, id, lease) = (client.clone(), stop.clone(), join.worker_id, join.lease_ms);
+        let (mut hb, stop, id, lease) = (client.clone(), stop.clone(), worker_id.clone(), join.lease_ms);
+        let rejoin = v1::JoinRequest { role: v1::Role::Learner as i32, name: args.name.clone(), ..Default::default() };
         rt.spawn(async move {
             loop {
                 tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
-                match hb.heartbeat(v1::HeartbeatRequest { worker_id: id }).await {
+                match hb.heartbeat(v1::HeartbeatRequest { worker_id: id.load(Ordering::SeqCst) }).await {
                     Ok(r) if r.get_ref().stop => stop.store(true, Ordering::SeqCst),
                     Ok(_) => {}
+                    Err(e) if e.code() == tonic::Code::NotFound => match hb.join(rejoin.clone()).await {
+                        Ok(j) => {
+                            let new = j.into_inner().worker_id;
+                            id.store(new, Ordering::SeqCst);
+                            tracing::warn!(worker_id = new, "lease lapsed; joined again");
+                        }
+                        Err(e) => tracing::warn!("joining again: {e}"),
+                    },
                     Err(e) => tracing::warn!("heartbeat: {e}"),
                 }
             }
@@ -173,15 +212,21 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                    ppo: Option<v1::PpoStats>|
      -> Result<()> {
         let bytes = policy.to_snapshot(&SnapshotMeta { policy_version: version, env_steps })?;
-        rt.block_on(tpsp_proto::client::publish_policy(client, version, env_steps, &bytes, ppo))?;
+        let id = worker_id.load(Ordering::SeqCst);
+        rt.block_on(tpsp_proto::client::publish_policy(client, id, version, env_steps, &bytes, ppo))?;
         Ok(())
     };
     publish(&mut client, &policy, version, env_steps, None)?;
     tracing::info!(version, "published the initial policy");
-    if version == 1 {
-        // The untrained policy, kept for the before/after evaluation.
-        save_checkpoint(&ckpt_dir, &policy, &opt, &SnapshotMeta { policy_version: version, env_steps })?;
-    }
+    // The untrained policy (kept for the before/after evaluation), or where a resumed one
+    // goes on from.
+    save_checkpoint(
+        &ckpt_dir,
+        &policy,
+        &opt,
+        &SnapshotMeta { policy_version: version, env_steps },
+        l.checkpoint_every,
+    )?;
 
     let mut sub = ChunkSubscriber::open(&join.run_id)?;
     let expect = Expectation { run_id_hash: join.run_id_hash, obs_dim: layout.dim() as u32 };
@@ -297,14 +342,52 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             let _publish = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.publish").entered();
             publish(&mut client, &policy, version, env_steps, ppo_stats)?;
         }
-        if version % l.checkpoint_every.max(1) == 0 {
-            save_checkpoint(&ckpt_dir, &policy, &opt, &SnapshotMeta { policy_version: version, env_steps })?;
-        }
+        save_checkpoint(
+            &ckpt_dir,
+            &policy,
+            &opt,
+            &SnapshotMeta { policy_version: version, env_steps },
+            l.checkpoint_every,
+        )?;
     }
-    save_checkpoint(&ckpt_dir, &policy, &opt, &SnapshotMeta { policy_version: version, env_steps })?;
+    save_checkpoint(
+        &ckpt_dir,
+        &policy,
+        &opt,
+        &SnapshotMeta { policy_version: version, env_steps },
+        l.checkpoint_every,
+    )?;
     tracing::info!(version, dropped_bad, dropped_stale, phases = %phases.fractions(), "stopping");
     if dropped_bad > 0 {
         tracing::warn!("{dropped_bad} bad chunks were dropped during the run");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_newest_transient_checkpoint_stays_beside_the_milestones() {
+        let dir = std::env::temp_dir().join(format!("tpsp-learner-ckpt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for v in [1u64, 9, 10, 11, 12, 20, 21] {
+            for kind in ["policy", "optim"] {
+                std::fs::write(dir.join(format!("{kind}-v{v}.safetensors")), b"x").unwrap();
+            }
+        }
+        std::fs::write(dir.join("latest"), "21").unwrap();
+        remove_transient(&dir, 21, 10);
+        let mut left: Vec<u64> = std::fs::read_dir(&dir)
+            .unwrap()
+            .filter_map(|e| e.ok()?.file_name().to_str().and_then(checkpoint_version))
+            .collect();
+        left.sort();
+        left.dedup();
+        assert_eq!(left, vec![1, 10, 20, 21]);
+        assert!(dir.join("optim-v21.safetensors").exists() && dir.join("latest").exists());
+        assert_eq!(checkpoint_version("policy-final.safetensors"), None);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

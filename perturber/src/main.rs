@@ -71,6 +71,8 @@ fn main() -> std::process::ExitCode {
 const LATEST: &str = "perturber-latest.safetensors";
 
 async fn run(args: Args) -> Result<()> {
+    // Under `coordinator up`: stop if the coordinator dies (and free the port for --resume).
+    tpsp_proto::lifetime::exit_with_parent("perturber");
     let mut client: CoordinatorClient = connect(&args.coordinator, Duration::from_secs(60)).await?;
     // A first join fetches the run config (the listen address is in it); the join after binding
     // advertises the real address and, under the same name, replaces this member.
@@ -113,6 +115,16 @@ async fn run(args: Args) -> Result<()> {
                 Some(Err(e)) => anyhow::bail!("{}: {e}", latest.display()),
                 None => {}
             }
+        }
+    }
+    // Continue perturber.csv's numbering: after G_φ's restored updates, or the last batch
+    // the file holds (random mode has no updates to restore).
+    if let Some(d) = &args.run_dir {
+        let done = last_csv_batch(&d.join("perturber.csv")).unwrap_or(0);
+        let updates = core.proposer_mut().trainer_mut().map_or(0, |t| t.num_updates());
+        core.continue_batches_after(done.max(updates));
+        if core.batches() > 0 {
+            tracing::info!(batches = core.batches(), "perturber.csv continues after batch {}", core.batches());
         }
     }
     let mode = core.mode();
@@ -260,7 +272,8 @@ async fn run(args: Args) -> Result<()> {
         })
     };
 
-    let token = Some(cfg.coordinator.token.clone());
+    // The run's token comes from the environment (the JoinReply's config never carries it).
+    let token = cfg.effective_token();
     let svc = PerturberService::new(core.clone(), token, Some(out_tx));
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<PerturberServer<PerturberService>>().await;
@@ -290,8 +303,21 @@ fn batch_tag(column: &str) -> Option<String> {
     (column != "batch" && column != "env_steps").then(|| format!("perturber_batch/{column}"))
 }
 
+/// The batch number of `perturber.csv`'s last complete row.
+fn last_csv_batch(path: &std::path::Path) -> Option<u64> {
+    let text = std::fs::read_to_string(path).ok()?;
+    text.lines().rev().filter(|l| !l.trim().is_empty()).find_map(|l| l.split(',').next()?.trim().parse().ok())
+}
+
 fn open_csv(path: &std::path::Path) -> Option<std::fs::File> {
     let new = !path.exists();
+    if !new {
+        match tpsp_proto::lifetime::drop_torn_tail(path) {
+            Ok(0) => {}
+            Ok(n) => tracing::warn!("{}: dropped a torn last line ({n} bytes)", path.display()),
+            Err(e) => tracing::warn!("{}: {e}", path.display()),
+        }
+    }
     match std::fs::OpenOptions::new().create(true).append(true).open(path) {
         Ok(mut f) => {
             if new {
@@ -318,6 +344,8 @@ fn log_batch(b: &BatchRecord) {
             "perturber/loss" = u.loss,
             "perturber/entropy" = u.entropy,
             "perturber/grad_norm" = u.grad_norm,
+            "perturber/mu_abs" = u.mu_abs_mean,
+            "perturber/log_std" = u.log_std_mean,
             candidates = b.candidates,
             "G_φ update"
         ),

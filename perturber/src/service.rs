@@ -121,15 +121,16 @@ pub struct BatchRecord {
 impl BatchRecord {
     /// The CSV header of [`BatchRecord::csv`].
     pub const CSV_HEADER: &'static str = "batch,policy_version,env_steps,lambda,size,dxi_mean,dxi_std,xi_per_mean,\
-xi_org_mean,candidates,loss,entropy,grad_norm";
+xi_org_mean,candidates,loss,entropy,grad_norm,mu_abs,log_std";
 
     pub fn csv(&self) -> String {
-        let (loss, ent, gn) = match &self.update {
-            Some(u) => (format!("{:.6}", u.loss), format!("{:.6}", u.entropy), format!("{:.6}", u.grad_norm)),
-            None => (String::new(), String::new(), String::new()),
+        let f = |v: f32| format!("{v:.6}");
+        let (loss, ent, gn, mu, ls) = match &self.update {
+            Some(u) => (f(u.loss), f(u.entropy), f(u.grad_norm), f(u.mu_abs_mean), f(u.log_std_mean)),
+            None => Default::default(),
         };
         format!(
-            "{},{},{},{:.4},{},{:.6},{:.6},{:.6},{:.6},{},{loss},{ent},{gn}\n",
+            "{},{},{},{:.4},{},{:.6},{:.6},{:.6},{:.6},{},{loss},{ent},{gn},{mu},{ls}\n",
             self.batch,
             self.policy_version,
             self.env_steps,
@@ -405,6 +406,17 @@ impl PerturberCore {
 
     fn generation(&self) -> u64 {
         self.proposer.trainer().map_or(self.batches, |t| t.num_updates())
+    }
+
+    /// Number the next batch after `done` (a restarted perturber continues `perturber.csv`
+    /// where it stopped, instead of counting from 1 again).
+    pub fn continue_batches_after(&mut self, done: u64) {
+        self.batches = self.batches.max(done);
+    }
+
+    /// Batches scored so far.
+    pub fn batches(&self) -> u64 {
+        self.batches
     }
 
     /// `ReportThreat`: every report is checked (ids known and not repeated) before any is used.

@@ -15,8 +15,10 @@ pub struct Auth {
 
 impl Auth {
     pub fn from_env() -> Auth {
-        let header =
-            std::env::var("TPSP_TOKEN").ok().filter(|t| !t.is_empty()).and_then(|t| format!("Bearer {t}").parse().ok());
+        let header = std::env::var(crate::config::TOKEN_ENV)
+            .ok()
+            .filter(|t| !t.is_empty())
+            .and_then(|t| format!("Bearer {t}").parse().ok());
         Auth { header }
     }
 }
@@ -85,9 +87,10 @@ pub async fn connect(url: &str, timeout: Duration) -> Result<CoordinatorClient, 
 /// Snapshot pieces of this size go over the wire.
 pub const CHUNK_BYTES: usize = 256 << 10;
 
-/// Upload a snapshot as a client stream of chunks.
+/// Upload a snapshot as a client stream of chunks, as learner `worker_id`.
 pub async fn publish_policy(
     client: &mut CoordinatorClient,
+    worker_id: u64,
     version: u64,
     env_steps: u64,
     bytes: &[u8],
@@ -104,6 +107,7 @@ pub async fn publish_policy(
             data: d.to_vec(),
             env_steps,
             ppo: if i == 0 { ppo } else { None },
+            worker_id,
         })
         .collect();
     let reply = client.publish_policy(tokio_stream::iter(chunks)).await?;

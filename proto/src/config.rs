@@ -19,6 +19,9 @@ pub struct RunSection {
     pub env_steps: u64,
     /// Training scenes D: `dir:PATH` or `gen:FAMILY[,…]@A..B` (default `gen:*@0..10000`).
     pub scenes: String,
+    /// Leave scene files of D that do not load out of sampling, with a count, instead of
+    /// refusing to start (default false: every bad file is named and the run does not start).
+    pub skip_bad_scenes: bool,
     /// Held-out evaluation scenes (default `gen:*@100000..100100`).
     pub eval_scenes: String,
     /// Evaluation episodes at the end of a run (default 100).
@@ -40,6 +43,7 @@ impl Default for RunSection {
             seed: 1,
             env_steps: 3_000_000,
             scenes: "gen:*@0..10000".into(),
+            skip_bad_scenes: false,
             eval_scenes: "gen:*@100000..100100".into(),
             eval_episodes: 100,
             select_scenes: "gen:*@200000..200100".into(),
@@ -160,7 +164,10 @@ impl Default for LearnerSection {
 pub struct CoordinatorSection {
     /// gRPC listen address (default 127.0.0.1:50061).
     pub addr: String,
-    /// Bearer token required on mutating calls; empty = none (default empty).
+    /// Bearer token required on mutating calls; empty = none, or the `TPSP_TOKEN` environment
+    /// variable when that is set (default empty). Prefer the variable: the token is never
+    /// written to `config.toml` or sent in a JoinReply, and `coordinator up` hands it to the
+    /// workers it starts.
     pub token: String,
     /// Worker lease, ms (default 10,000).
     pub lease_ms: u32,
@@ -294,6 +301,9 @@ impl Default for BufferSection {
     }
 }
 
+/// The environment variable that carries the run's bearer token to every role.
+pub const TOKEN_ENV: &str = "TPSP_TOKEN";
+
 /// The whole run configuration.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -382,8 +392,21 @@ impl RunConfig {
     }
 
     /// The resolved config as TOML.
+    /// The config as TOML, as `config.toml` and every JoinReply carry it: without
+    /// `coordinator.token`, which is never written out (workers and a resumed coordinator read
+    /// it from [`TOKEN_ENV`]).
     pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_default()
+        let mut c = self.clone();
+        c.coordinator.token.clear();
+        toml::to_string_pretty(&c).unwrap_or_default()
+    }
+
+    /// The bearer token of the run: `coordinator.token` when set, else [`TOKEN_ENV`]; `None`
+    /// for none.
+    pub fn effective_token(&self) -> Option<String> {
+        Some(self.coordinator.token.clone())
+            .filter(|t| !t.is_empty())
+            .or_else(|| std::env::var(TOKEN_ENV).ok().filter(|t| !t.is_empty()))
     }
 
     /// Check every field; report all problems together.

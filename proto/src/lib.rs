@@ -12,6 +12,7 @@ pub mod chunk;
 pub mod client;
 pub mod config;
 pub mod convert;
+pub mod lifetime;
 pub mod shm;
 pub mod telemetry;
 pub mod tensorboard;

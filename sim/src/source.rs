@@ -256,6 +256,21 @@ impl SceneSource {
         Ok(scene)
     }
 
+    /// Load every scene file of a `dir:` source once, without caching: the index and the
+    /// error (which names the file and, for bad JSON, where in it) of each that fails. Empty
+    /// for generated sources, whose scenes are valid by construction. Files load in parallel.
+    pub fn check_files(&self) -> Vec<(usize, String)> {
+        use rayon::prelude::*;
+        let mut bad: Vec<(usize, String)> = self
+            .files
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, f)| Scene::load(f, self.load).err().map(|e| (i, format!("{}: {e}", f.display()))))
+            .collect();
+        bad.sort_by_key(|(i, _)| *i);
+        bad
+    }
+
     /// Scene by id.
     pub fn get_by_id(&self, id: &str) -> Result<Arc<Scene>, SourceError> {
         self.get(self.index_of(id)?)
