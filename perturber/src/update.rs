@@ -334,6 +334,51 @@ mod tests {
         assert_eq!(tr.num_updates(), 400);
     }
 
+    /// Where Δξ grows with |z| (as a threat often does), REINFORCE pushes μ towards saturation;
+    /// the soft bound keeps |μ| ≤ MU_MAX, so the squashed entropy keeps a gradient and the
+    /// update stays finite and small (the unbounded μ of a 16M-step run ended deep in tanh's
+    /// tail with gradient norms of 10⁸).
+    #[test]
+    fn mu_stays_bounded_when_saturation_pays() {
+        let dev = Device::Cpu;
+        let cfg = ReinforceConfig { lr: 1e-2, ..ReinforceConfig::default() };
+        let mut tr = Reinforce::new(tiny_cfg(), cfg, 7, &dev).unwrap();
+        let feats: Vec<SceneFeatures> = (0..32).map(|i| random_features(i % 6, 1 + i % 5, i as u64)).collect();
+        let z_pi = random_z_pi(feats.len(), tiny_cfg().latent_in, 5);
+        let zmax = zmax_vector(&ZMax::default());
+        let batch = FeatureBatch::from_features(&feats).unwrap();
+        let mut rng = Rng::new(9);
+        let mut worst_norm = 0f32;
+        let mut max_mu = 0f32;
+        let mut entropy_per_dim = 0f32;
+        for _ in 0..1000 {
+            let out = tr.net().forward(&batch, &z_pi, None).unwrap();
+            let used = out.mask.sum_all().unwrap().to_scalar::<f32>().unwrap() / feats.len() as f32;
+            let (mu, ls) = (out.mu.to_vec2::<f32>().unwrap(), out.log_std.to_vec2::<f32>().unwrap());
+            max_mu = mu.iter().flatten().fold(max_mu, |m, v| m.max(v.abs()));
+            let mut samples = Vec::new();
+            let mut dxi = Vec::new();
+            for (b, sel) in out.selections.iter().enumerate() {
+                let mask = sel.z_mask();
+                let z_raw = sample_raw(&mu[b], &ls[b], &mask, &mut rng).unwrap();
+                let z = squash(&z_raw, 1.0, &zmax);
+                // Pays for the size of the perturbation: the more saturated, the better.
+                dxi.push((0..Z_DIM).map(|d| mask[d] * (z[d] / zmax[d].max(1e-6)).abs()).sum::<f32>());
+                samples.push(Sample { z_raw, selection: *sel });
+            }
+            let st = tr.update(&feats, &z_pi, &samples, &dxi).unwrap();
+            worst_norm = worst_norm.max(st.grad_norm);
+            entropy_per_dim = st.entropy / used;
+        }
+        let mu_bound = crate::net::MU_MAX;
+        // (Without the bound μ reached 4,634 here and the entropy −8.7 per dimension.)
+        assert!(max_mu <= mu_bound, "max |μ| {max_mu}");
+        // At |μ| = 3 and σ = e⁻³ a dimension's squashed entropy is about −6.2; the floor, deep
+        // in the tail, is about −13.8.
+        assert!(entropy_per_dim > -8.0, "squashed entropy per used dimension {entropy_per_dim} (max |μ| {max_mu})");
+        assert!(worst_norm < 1e4, "gradient norm reached {worst_norm}");
+    }
+
     #[test]
     fn bad_updates_are_refused_without_a_step() {
         let mut tr = Reinforce::new(tiny_cfg(), ReinforceConfig::default(), 1, &Device::Cpu).unwrap();

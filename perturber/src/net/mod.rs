@@ -10,7 +10,8 @@
 //!   [e_ego, c_obj, e_road, e_risk, e_policy] ── fusion MLP → h [B,F] ───┘
 //!   f_score([e_obj_i, h]) → masked softmax over valid objects = w_obj; top-K slots (CPU, detached)
 //!   per selected position p: E_K row = e_obj_slot · s(w_slot); g_μ, g_σ([E_K row, h]) → (δv, δt)
-//!   ego: g_μ, g_σ(h) → (δs, δd, δψ, δv);  μ, log σ: [B, 2K+4], log σ clamped to [−5, 2]
+//!   ego: g_μ, g_σ(h) → (δs, δd, δψ, δv);  μ, log σ: [B, 2K+4], μ soft-bounded to ±3
+//!   ([`MU_MAX`]), log σ clamped to [−3, 2]
 //! ```
 //!
 //! Every MLP is Linear + ReLU per layer (ours; the paper gives widths only). The road pool is a
@@ -53,6 +54,17 @@ use crate::{PerturberError, Result};
 pub const LOG_STD_MIN: f32 = -3.0;
 /// Upper bound of log σ.
 pub const LOG_STD_MAX: f32 = 2.0;
+
+/// Soft bound of μ: μ = M·tanh(μ_pre / M), so |μ| ≤ M (tanh(3) = 0.995: z still reaches 99.5%
+/// of λ·z_max at the mean). Without it μ had no bound: where a larger perturbation pays more
+/// Δξ, REINFORCE pushes μ on past saturation (every selected object at ±λ·z_max), into tanh's
+/// flat tail, where the samples differ only in the noise and the squashed entropy bonus has no
+/// gradient left (its 1e-6 floor). In a TPSP run at 16M steps (seed 4, round 8 of
+/// the issue #15 note) the entropy estimate fell from +5.1 to −210 (the floor, ≈ −13.8 per used
+/// dimension, so |z_raw| ≳ 7 in every dimension), the REINFORCE loss reached ±8·10⁶ and the
+/// gradient norm 5.6·10⁸ (stale samples scored under a μ that had moved by far more than σ):
+/// G_φ had become a fixed maximal perturbation. Test: `update::tests::mu_stays_bounded_when_saturation_pays`.
+pub const MU_MAX: f32 = 3.0;
 
 /// How a selected object row enters the heads (see the module docs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -133,7 +145,7 @@ impl GNetConfig {
 /// What one forward pass returns.
 #[derive(Clone, Debug)]
 pub struct GOutput {
-    /// μ `[B, Z_DIM]`.
+    /// μ `[B, Z_DIM]`, |μ| < [`MU_MAX`].
     pub mu: Tensor,
     /// log σ `[B, Z_DIM]`, clamped to [[`LOG_STD_MIN`], [`LOG_STD_MAX`]].
     pub log_std: Tensor,
@@ -437,7 +449,8 @@ impl GNet {
 
         let obj_mu = self.obj_mu.forward(&rows, &h, k)?.reshape((b, 2 * k))?;
         let obj_ls = self.obj_log_std.forward(&rows, &h, k)?.reshape((b, 2 * k))?;
-        let mu = Tensor::cat(&[obj_mu, self.ego_mu.forward(&h)?], 1)?;
+        let mu_pre = Tensor::cat(&[obj_mu, self.ego_mu.forward(&h)?], 1)?;
+        let mu = ((mu_pre / MU_MAX as f64)?.tanh()? * MU_MAX as f64)?;
         let log_std = Tensor::cat(&[obj_ls, self.ego_log_std.forward(&h)?], 1)?.clamp(LOG_STD_MIN, LOG_STD_MAX)?;
         let mask: Vec<f32> = selections.iter().flat_map(|s| s.z_mask()).collect();
         let mask = Tensor::from_vec(mask, (b, Z_DIM), &self.device)?;
