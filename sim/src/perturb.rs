@@ -541,33 +541,38 @@ mod tests {
     }
 
     #[test]
-    fn spawn_shift_keeps_object_absent_for_exactly_10_steps() {
+    fn a_spawn_shift_runs_an_object_there_at_t0_behind_its_log() {
+        // The lead's log runs from step 0 (x = 30) at 10 m/s; t₀ is log step 10 (x = 40).
         let scene = lead_scene();
-        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.0, dt_s: 1.0 }], EgoPerturbation::default())
-            .unwrap();
-        // The clock alone: no spawn gate beyond overlaps (the lead enters 20 m ahead).
+        let shifted = |dt_s: f32| {
+            Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.0, dt_s }], EgoPerturbation::default()).unwrap()
+        };
+        // The clock alone: no spawn gate beyond overlaps.
         let cfg = SimConfig { spawn_clearance_m: 0.0, spawn_headway_s: 0.0, ..SimConfig::default() };
-        let mut w = World::new(cfg, &apply(&scene, &z).unwrap());
-        let mut absent = 0;
-        let mut first_present = None;
         let keep = crate::world::dynamics::encode_action(0.0, 0.0);
+        let log_x = |step: usize| scene.objects.frame(1, step).x;
+        // δt = 0.5 s, within the log's 1 s of history: there from t₀, where its log was 5 steps
+        // earlier, and on at that lag (a small shift is a small change, not an absence).
+        let mut w = World::new(cfg, &apply(&scene, &shifted(0.5)).unwrap());
+        assert!(w.present[1]);
+        assert_eq!(w.x[1], log_x(5));
+        for k in 1..=20 {
+            w.step(&[keep]);
+            assert!(w.present[1], "step {k}");
+            assert_eq!(w.x[1], log_x(5 + k), "step {k}");
+        }
+        // δt = 2 s, past the history: absent for exactly 10 steps, then it enters where its log
+        // starts.
+        let mut w = World::new(cfg, &apply(&scene, &shifted(2.0)).unwrap());
+        let mut first_present = None;
         for k in 0..40 {
-            if !w.present[1] {
-                absent += 1;
-            } else if first_present.is_none() {
+            if w.present[1] && first_present.is_none() {
                 first_present = Some(k);
+                assert_eq!(w.x[1], log_x(0));
             }
             w.step(&[keep]);
         }
-        assert_eq!(absent, 10);
         assert_eq!(first_present, Some(10));
-        // It appears where its log was at the episode start.
-        let w0 = World::new(cfg, &apply(&scene, &Perturbation::ZERO).unwrap());
-        let mut w = World::new(cfg, &apply(&scene, &z).unwrap());
-        for _ in 0..10 {
-            w.step(&[keep]);
-        }
-        assert_eq!(w.x[1], w0.x[1]);
     }
 
     #[test]

@@ -278,9 +278,13 @@ impl World {
                 }
             }
         }
-        // The feasible start (`perturb::start_conflict`): an object whose clock z changed and
-        // that the ego could not stop for at t₀ is not there yet; it waits at its entry point
-        // and enters through the spawn gate, as a delayed object does.
+        // The feasible start (`perturb::start_conflict`): an object whose changed clock z puts
+        // it where the ego could not stop for it at t₀, when on its logged clock it was not, is
+        // not there yet; it waits at its entry point and enters through the spawn gate, as a
+        // delayed object does. A conflict the log itself has (crossing traffic closing fast at
+        // an intersection, a lead the ego is gaining on) is left alone: removing such objects
+        // for any change of clock, however small, took away 0.75 of the 1.6 selected objects
+        // per generated intersection under small random speed changes alone (issue #16 note).
         let e = self.agents[0] as usize;
         let (ego, ev) = (self.obb(e, false), [self.vx[e], self.vy[e]]);
         for j in 0..n {
@@ -288,6 +292,10 @@ impl World {
                 && self.present[j]
                 && (self.clock_dv[j] != 0.0 || self.clock_shift_steps[j] != 0.0)
                 && crate::perturb::start_conflict(&ego, ev, &self.obb(j, false), [self.vx[j], self.vy[j]])
+                && !replay(o, j, 0, 0.0, 0.0).is_some_and(|s| {
+                    let logged = Obb::new(s.x, s.y, s.heading, o.length[j], o.width[j]);
+                    crate::perturb::start_conflict(&ego, ev, &logged, [s.vx, s.vy])
+                })
             {
                 self.present[j] = false;
                 self.traffic_live[j] = false;
@@ -916,26 +924,27 @@ mod tests {
 
     #[test]
     fn spawn_gate_holds_a_delayed_lead_until_the_ego_is_clear() {
-        // Ego at x = 10 m at t₀, lead at 40 m, both 10 m/s; the lead delayed 3 s would appear at
-        // x = 40 at step 30, exactly where the ego then is. Same speeds: no closing, so the
-        // margin is the 2 m clearance; the grown lead box (4.5 + 2·2 m long) clears the ego's
-        // (4.5 m) once x_ego − 40 > 4.25 + 2.25 = 6.5, i.e. 10 + k > 46.5: k = 37. It enters
-        // where its log starts.
+        // Ego at x = 10 m at t₀, lead at 40 m, both 10 m/s, their logs from step 0 (1 s before
+        // t₀: the lead at x = 30). Delayed 3 s, past that second of history, the lead's clock
+        // reaches its log's first frame at step 20, at x = 30, exactly where the ego then is.
+        // Same speeds: no closing, so the margin is the 2 m clearance; the grown lead box
+        // (4.5 + 2·2 m long) clears the ego's (4.5 m) once x_ego − 30 > 4.25 + 2.25 = 6.5, i.e.
+        // 10 + k > 36.5: k = 27. It enters where its log starts.
         let cars = [Car::at(0.0, 0.0, 10.0), Car::at(30.0, 0.0, 10.0)];
         let scene = compile(&straight_road(&cars, 5.5));
-        let x_t0 = World::new(SimConfig::default(), &apply(&scene, &Perturbation::ZERO).unwrap()).x[1];
+        let x_log0 = scene.objects.frame(1, 0).x;
         for traffic in [Traffic::Log, Traffic::Reactive] {
-            // By default the margin is the 50 m observation radius: the ego, at x = 90 by the
-            // end, never gets 50 + 4.5 m clear of the entry point, so the lead never appears.
+            // By default the margin is the 50 m observation radius: the lead waits until the
+            // ego is 50 + 4.5 m past its entry point, 10 + k > 84.5: k = 75.
             let default = SimConfig { traffic, ..SimConfig::default() };
-            assert_eq!(first_present(&cars, &delayed(3.0), default).0, None, "{traffic:?}");
+            assert_eq!(first_present(&cars, &delayed(3.0), default).0, Some(75), "{traffic:?}");
             let cfg = SimConfig { spawn_clearance_m: 2.0, ..default };
             let (k, x) = first_present(&cars, &delayed(3.0), cfg);
-            assert_eq!(k, Some(37), "{traffic:?}");
-            assert_eq!(x, x_t0, "{traffic:?}");
-            // With no margin only an overlap holds it: 10 + k − 40 > 4.5, k = 35.
+            assert_eq!(k, Some(27), "{traffic:?}");
+            assert_eq!(x, x_log0, "{traffic:?}");
+            // With no margin only an overlap holds it: 10 + k − 30 > 4.5, k = 25.
             let off = SimConfig { spawn_clearance_m: 0.0, spawn_headway_s: 0.0, ..cfg };
-            assert_eq!(first_present(&cars, &delayed(3.0), off).0, Some(35), "{traffic:?}");
+            assert_eq!(first_present(&cars, &delayed(3.0), off).0, Some(25), "{traffic:?}");
         }
         // Objects on their logged clocks are never held: unperturbed, the lead is there at t₀.
         assert_eq!(first_present(&cars, &Perturbation::ZERO, SimConfig::default()).0, Some(1));
@@ -963,18 +972,37 @@ mod tests {
     }
 
     #[test]
+    fn a_conflict_the_log_already_has_is_no_reason_to_remove_an_object() {
+        // Ego at x = 10 m at t₀ (20 m/s) gaining on a slow lead at x = 25 (5 m/s): a box gap
+        // of 10.5 m against a stopping margin of 1 + 1.5 + 15²/6 = 40 m, in the log itself. A
+        // 1% speed change on the lead (same place at t₀) keeps it there; the feasible start
+        // removes only conflicts that the changed clock creates (see the test above).
+        let cars = [Car::at(-10.0, 0.0, 20.0), Car::at(20.0, 0.0, 5.0)];
+        let scene = compile(&straight_road(&cars, 5.5));
+        let nudged = Perturbation::new(
+            &[crate::perturb::ObjectPerturbation { obj: 1, dv: 0.01, dt_s: 0.0 }],
+            Default::default(),
+        )
+        .unwrap();
+        let w = World::new(SimConfig::default(), &apply(&scene, &nudged).unwrap());
+        assert!(w.present[1], "the slow lead stays");
+        assert_eq!(w.x[1], World::new(SimConfig::default(), &apply(&scene, &Perturbation::ZERO).unwrap()).x[1]);
+    }
+
+    #[test]
     fn spawn_gate_margin_grows_with_the_closing_speed() {
-        // Ego 20 m/s from x = 20 m at t₀; a slower lead (10 m/s) at x = 50 m, delayed 1 s: at
-        // step 10 the ego is at 40, 10 m behind the entry point, closing at 10 m/s. With the 2 s
+        // Ego 20 m/s from x = 20 m at t₀; a slower lead (10 m/s) whose log starts at x = 40 m
+        // (step 0, 1 s before t₀), delayed 1.5 s: its clock reaches that first frame at step 5,
+        // when the ego is at 30, 10 m behind the entry point, closing at 10 m/s. With the 2 s
         // headway the margin is 2 + 2·10 = 22 m and it is held; the ego drives past, and the
-        // lead enters once the ego is 6.5 m beyond it (no closing then): 40 + 2(k − 10) > 56.5,
-        // k = 19. Without the headway term the 2 m margin (6.5 m centre to centre) lets it in at
-        // step 10.
+        // lead enters once the ego is 6.5 m beyond it (no closing then): 20 + 2k > 46.5,
+        // k = 14. Without the headway term the 2 m margin (6.5 m centre to centre) lets it in at
+        // step 5.
         let cars = [Car::at(0.0, 0.0, 20.0), Car::at(40.0, 0.0, 10.0)];
         let cfg = SimConfig { spawn_clearance_m: 2.0, ..SimConfig::default() };
-        assert_eq!(first_present(&cars, &delayed(1.0), cfg).0, Some(19));
+        assert_eq!(first_present(&cars, &delayed(1.5), cfg).0, Some(14));
         let no_headway = SimConfig { spawn_headway_s: 0.0, ..cfg };
-        assert_eq!(first_present(&cars, &delayed(1.0), no_headway).0, Some(10));
+        assert_eq!(first_present(&cars, &delayed(1.5), no_headway).0, Some(5));
     }
 
     #[test]
@@ -1007,17 +1035,18 @@ mod tests {
 
     #[test]
     fn reactive_objects_keep_their_perturbations() {
-        // δv = +0.5 on the lone follower far behind: it tracks 15 m/s; δt = 1 s keeps it
-        // absent for 10 steps, as in log replay.
+        // δv = +0.5 on the lone follower far behind: it tracks 15 m/s; δt = 2 s, past its log's
+        // 1 s of history, keeps it absent until its clock τ = 10 + (k − 20)·1.5 reaches the
+        // log's first frame (τ ≥ 0 from k = 13⅓), as in log replay.
         use crate::perturb::ObjectPerturbation;
         let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(-200.0, 0.0, 10.0)], 5.5));
-        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.5, dt_s: 1.0 }], Default::default()).unwrap();
+        let z = Perturbation::new(&[ObjectPerturbation { obj: 1, dv: 0.5, dt_s: 2.0 }], Default::default()).unwrap();
         let init = apply(&scene, &z).unwrap();
         let mut w = World::new(SimConfig { traffic: Traffic::Reactive, ..SimConfig::default() }, &init);
         let keep = encode_action(0.0, 0.0);
         for k in 1..=20 {
             w.step(&[keep]);
-            assert_eq!(w.present[1], k >= 10, "step {k}");
+            assert_eq!(w.present[1], k >= 14, "step {k}");
         }
         assert!((w.speed[1] - 15.0).abs() < 1e-4, "{}", w.speed[1]);
     }

@@ -1,11 +1,20 @@
 //! Log replay on a warped clock (ARCHITECTURE §3).
 //!
 //! Object i at episode step k (time t = t₀ + k·dt) is the log interpolated at log time
-//! τ = t₀ + (t − t₀ − δt_i)·(1 + δv_i), with velocity scaled by (1 + δv_i). *(Ours, made
-//! precise:)* the object is present only while τ lies in its valid span clipped to start at t₀
-//! — a positive δt therefore keeps it absent for exactly δt/dt steps — and both log frames
-//! around τ are valid. All arithmetic is in log-step units, so with δ = 0 the replay hits log
-//! frames exactly and reproduces the log bit for bit.
+//! τ = t₀ + (t − t₀ − δt_i)·(1 + δv_i), with velocity scaled by (1 + δv_i), present while τ
+//! lies in its valid log span and both log frames around τ are valid (ARCHITECTURE §3 as
+//! written). The span includes the log's history before t₀ (1 s in WOMD and in the generated
+//! scenes), so a positive δt runs an object that is there at t₀ that much behind its schedule
+//! — where the log had it δt earlier — and only an object whose log starts later (or a δt past
+//! the history) spawns later. All arithmetic is in log-step units, so with δ = 0 the replay
+//! hits log frames exactly and reproduces the log bit for bit.
+//!
+//! *(An earlier reading clipped the span at t₀, so any δt > 0, however small, took an object
+//! that was there at t₀ away until its clock reached t₀, and the spawn gate then kept it out
+//! while the ego was within 50 m: small random perturbations (λ = 0.2, σ = e⁻¹) removed 1.55
+//! of the 2.9 selected objects at t₀ and lowered ξ by 0.041 on average over 200 generated
+//! scenes — G_φ was rewarded for perturbations that delete threats, not create them; issue #16
+//! note, `results/issue16/dxi_probe/`.)*
 
 use crate::scene::{EPISODE_START_STEP, LOG_STEPS, ObjectLogs};
 
@@ -30,7 +39,7 @@ pub fn warped_log_step(k: usize, dv: f32, dt_steps: f32) -> f32 {
 #[inline]
 pub fn replay(logs: &ObjectLogs, obj: usize, k: usize, dv: f32, dt_steps: f32) -> Option<ReplayState> {
     let tau = warped_log_step(k, dv, dt_steps);
-    if !(EPISODE_START_STEP as f32..=(LOG_STEPS - 1) as f32).contains(&tau) {
+    if !(0.0..=(LOG_STEPS - 1) as f32).contains(&tau) {
         return None;
     }
     log_at(logs, obj, tau, 1.0 + dv)
