@@ -7,7 +7,7 @@
 //!
 //! - the desired speed v₀ is the log's speed at the object's *nominal* clock, the clock of log
 //!   replay τ_nom = t₀ + (k − δt/dt)(1 + δv), scaled by (1 + δv): the perturbations keep their
-//!   meaning (δv scales the speed along the path, δt delays the spawn);
+//!   meaning (δv scales the speed along the path, δt shifts the object in time along its log);
 //! - the acceleration is min(a_track, a_lead): a_track = (v₀ − v)/dt follows the log's speed
 //!   profile, and a_lead = A·(1 − (s*/g)²), s* = s₀ + max(0, v·T + v·Δv/(2√(A·B))), is IDM's
 //!   interaction term for the nearest object ahead on the path (gap g, closing speed Δv),
