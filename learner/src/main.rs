@@ -64,7 +64,7 @@ fn save_checkpoint(dir: &Path, policy: &Policy, opt: &AdamW, meta: &SnapshotMeta
     let tmp = dir.join("latest.tmp");
     std::fs::write(&tmp, v.to_string())?;
     std::fs::rename(&tmp, dir.join("latest"))?;
-    if v % every.max(1) == 0 {
+    if v.is_multiple_of(every.max(1)) {
         tracing::info!(version = v, "checkpoint written");
     }
     remove_transient(dir, v, every);
@@ -83,7 +83,7 @@ fn remove_transient(dir: &Path, newest: u64, every: u64) {
     for e in entries.flatten() {
         let name = e.file_name();
         let Some(v) = name.to_str().and_then(checkpoint_version) else { continue };
-        if v != newest && v != 1 && v % every.max(1) != 0 {
+        if v != newest && v != 1 && !v.is_multiple_of(every.max(1)) {
             let _ = std::fs::remove_file(e.path());
         }
     }
@@ -216,17 +216,20 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         rt.block_on(tpsp_proto::client::publish_policy(client, id, version, env_steps, &bytes, ppo))?;
         Ok(())
     };
+    let checkpoint = |policy: &Policy, opt: &AdamW, version: u64, env_steps: u64| {
+        save_checkpoint(
+            &ckpt_dir,
+            policy,
+            opt,
+            &SnapshotMeta { policy_version: version, env_steps },
+            l.checkpoint_every,
+        )
+    };
     publish(&mut client, &policy, version, env_steps, None)?;
     tracing::info!(version, "published the initial policy");
     // The untrained policy (kept for the before/after evaluation), or where a resumed one
     // goes on from.
-    save_checkpoint(
-        &ckpt_dir,
-        &policy,
-        &opt,
-        &SnapshotMeta { policy_version: version, env_steps },
-        l.checkpoint_every,
-    )?;
+    checkpoint(&policy, &opt, version, env_steps)?;
 
     let mut sub = ChunkSubscriber::open(&join.run_id)?;
     let expect = Expectation { run_id_hash: join.run_id_hash, obs_dim: layout.dim() as u32 };
@@ -342,21 +345,9 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             let _publish = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.publish").entered();
             publish(&mut client, &policy, version, env_steps, ppo_stats)?;
         }
-        save_checkpoint(
-            &ckpt_dir,
-            &policy,
-            &opt,
-            &SnapshotMeta { policy_version: version, env_steps },
-            l.checkpoint_every,
-        )?;
+        checkpoint(&policy, &opt, version, env_steps)?;
     }
-    save_checkpoint(
-        &ckpt_dir,
-        &policy,
-        &opt,
-        &SnapshotMeta { policy_version: version, env_steps },
-        l.checkpoint_every,
-    )?;
+    checkpoint(&policy, &opt, version, env_steps)?;
     tracing::info!(version, dropped_bad, dropped_stale, phases = %phases.fractions(), "stopping");
     if dropped_bad > 0 {
         tracing::warn!("{dropped_bad} bad chunks were dropped during the run");

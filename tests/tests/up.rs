@@ -40,8 +40,8 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
             "--set",
             "learner.minibatch_size=512",
             "--set",
-            // Only the initial and the final checkpoint: the learner killed below restarts from
-            // v1 while the coordinator holds newer versions.
+            // No milestone checkpoint but v1: the learner killed below restarts from the newest
+            // (transient) checkpoint, the version it last published.
             "learner.checkpoint_every=1000",
             "--set",
             "coordinator.restart_window_s=600",
@@ -162,15 +162,19 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
     let metrics = std::fs::read_to_string(run_dir.join("metrics.csv")).expect("metrics.csv");
     let versions: Vec<u64> = metrics.lines().skip(1).filter_map(|l| l.split(',').next()?.parse().ok()).collect();
     assert!(versions.len() >= 3, "metrics.csv:\n{metrics}");
-    assert!(versions.windows(2).all(|w| w[1] > w[0]), "versions must increase:\n{metrics}");
+    // Consecutive: the killed learner lost no version, and none was published twice.
+    assert!(versions.windows(2).all(|w| w[1] == w[0] + 1), "versions must go up by one:\n{metrics}");
 
     // The learner saw chunks collected under advancing policy versions, and its restart went on
-    // from the coordinator's latest version.
+    // from its newest checkpoint (or the coordinator's latest version, where that was newer).
     let learner_log = std::fs::read_to_string(run_dir.join("logs/learner-0.log")).expect("learner log");
-    assert!(
-        learner_log.contains("continuing from its latest"),
-        "the restarted learner did not take the latest version"
-    );
+    assert!(learner_log.contains("resuming from checkpoint"), "the restarted learner did not resume from a checkpoint");
+    let ckpts: Vec<String> = std::fs::read_dir(run_dir.join("checkpoints"))
+        .expect("checkpoints")
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("policy-v"))
+        .collect();
+    assert!(ckpts.len() <= 3, "only v1, the newest and the selected-from milestones (none here) stay: {ckpts:?}");
     let chunk_versions: Vec<u64> = learner_log
         .lines()
         .filter_map(|l| l.split("chunk_version_max=").nth(1)?.split_whitespace().next()?.parse().ok())
