@@ -426,26 +426,13 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                 tokio::spawn(async move {
                     loop {
                         tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
-                        let worker_id = member_hb.load(Ordering::SeqCst);
-                        match hb.heartbeat(v1::HeartbeatRequest { worker_id }).await {
-                            Ok(r) => {
-                                let r = r.into_inner();
-                                if r.stop {
-                                    stop_hb.store(true, Ordering::SeqCst);
-                                }
-                                *addr_hb.lock().unwrap_or_else(|p| p.into_inner()) = r.perturber_addr;
+                        // A lapsed lease (the actor was stopped, or the coordinator restarted)
+                        // joins again under the same name.
+                        if let Some(r) = tpsp_proto::client::heartbeat_or_rejoin(&mut hb, &member_hb, &rejoin).await {
+                            if r.stop {
+                                stop_hb.store(true, Ordering::SeqCst);
                             }
-                            // The lease lapsed (the actor was stopped, or the coordinator
-                            // restarted): join again under the same name.
-                            Err(e) if e.code() == tonic::Code::NotFound => match hb.join(rejoin.clone()).await {
-                                Ok(j) => {
-                                    let id = j.into_inner().worker_id;
-                                    member_hb.store(id, Ordering::SeqCst);
-                                    tracing::warn!(worker_id = id, "lease lapsed; joined again");
-                                }
-                                Err(e) => tracing::warn!("joining again: {e}"),
-                            },
-                            Err(e) => tracing::warn!("heartbeat: {e}"),
+                            *addr_hb.lock().unwrap_or_else(|p| p.into_inner()) = r.perturber_addr;
                         }
                     }
                 });

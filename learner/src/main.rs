@@ -189,18 +189,8 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         rt.spawn(async move {
             loop {
                 tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
-                match hb.heartbeat(v1::HeartbeatRequest { worker_id: id.load(Ordering::SeqCst) }).await {
-                    Ok(r) if r.get_ref().stop => stop.store(true, Ordering::SeqCst),
-                    Ok(_) => {}
-                    Err(e) if e.code() == tonic::Code::NotFound => match hb.join(rejoin.clone()).await {
-                        Ok(j) => {
-                            let new = j.into_inner().worker_id;
-                            id.store(new, Ordering::SeqCst);
-                            tracing::warn!(worker_id = new, "lease lapsed; joined again");
-                        }
-                        Err(e) => tracing::warn!("joining again: {e}"),
-                    },
-                    Err(e) => tracing::warn!("heartbeat: {e}"),
+                if tpsp_proto::client::heartbeat_or_rejoin(&mut hb, &id, &rejoin).await.is_some_and(|r| r.stop) {
+                    stop.store(true, Ordering::SeqCst);
                 }
             }
         });

@@ -146,24 +146,12 @@ async fn run(args: Args) -> Result<()> {
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
-                let worker_id = current_id.load(std::sync::atomic::Ordering::SeqCst);
-                match hb.heartbeat(v1::HeartbeatRequest { worker_id }).await {
-                    Ok(r) if r.get_ref().stop => {
-                        let _ = stop_tx.send(true);
-                        return;
-                    }
-                    Ok(_) => {}
-                    // The lease lapsed (the coordinator then forgot this perturber's address and
-                    // actors stopped asking it): join again under the same name and address.
-                    Err(e) if e.code() == tonic::Code::NotFound => match hb.join(rejoin.clone()).await {
-                        Ok(j) => {
-                            let id = j.into_inner().worker_id;
-                            current_id.store(id, std::sync::atomic::Ordering::SeqCst);
-                            tracing::warn!(worker_id = id, "lease lapsed; joined again");
-                        }
-                        Err(e) => tracing::warn!("joining again: {e}"),
-                    },
-                    Err(e) => tracing::warn!("heartbeat: {e}"),
+                // A lapsed lease (the coordinator then forgot this perturber's address and actors
+                // stopped asking it) joins again under the same name and address.
+                if tpsp_proto::client::heartbeat_or_rejoin(&mut hb, &current_id, &rejoin).await.is_some_and(|r| r.stop)
+                {
+                    let _ = stop_tx.send(true);
+                    return;
                 }
             }
         });
