@@ -11,6 +11,9 @@ use tonic::transport::Server;
 use tonic::transport::server::TcpIncoming;
 use tpsp_proto::v1::coordinator_server::CoordinatorServer;
 
+/// Most open streams, and requests in flight, per connection.
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
+
 /// Bind `addr` (port 0 picks a free port) and return the listener and its real address.
 pub async fn bind(addr: SocketAddr) -> std::io::Result<(TcpListener, SocketAddr)> {
     let l = TcpListener::bind(addr).await?;
@@ -41,7 +44,13 @@ pub async fn serve(
     let (reflection_v1, reflection_v1alpha) = (reflection("v1").build_v1()?, reflection("v1alpha").build_v1alpha()?);
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     Server::builder()
+        // Per connection (a worker holds one): at most 64 open streams (HTTP/2's
+        // SETTINGS_MAX_CONCURRENT_STREAMS; a worker uses two or three) and 64 requests in
+        // flight, so one caller cannot hold the server's tasks.
+        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
+        .concurrency_limit_per_connection(MAX_STREAMS_PER_CONNECTION as usize)
         .layer(RpcMetricsLayer(metrics))
+        .layer(tpsp_proto::size_limit::SizeStatusLayer)
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

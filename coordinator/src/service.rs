@@ -25,15 +25,7 @@ pub struct CoordinatorService {
     policy_tx: Arc<watch::Sender<v1::PolicyVersion>>,
 }
 
-/// FNV-1a of the run id: the `run_id_hash` in chunk headers.
-pub fn run_id_hash(run_id: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in run_id.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x100_0000_01b3);
-    }
-    h
-}
+pub use tpsp_proto::chunk::run_id_hash;
 
 impl CoordinatorService {
     pub fn new(core: Core) -> CoordinatorService {
@@ -64,7 +56,8 @@ impl CoordinatorService {
 impl v1::coordinator_server::Coordinator for CoordinatorService {
     async fn join(&self, req: Request<v1::JoinRequest>) -> Result<Response<v1::JoinReply>, Status> {
         self.authorize(&req)?;
-        let peer = req.remote_addr().map(|a| a.to_string());
+        let remote = req.remote_addr();
+        let peer = remote.map(|a| a.to_string());
         let r = req.into_inner();
         let expected = {
             let c = self.core();
@@ -78,8 +71,10 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         }
         let info = JoinInfo::try_from(r)?;
         let mut c = self.core();
-        let id =
-            c.join(info.role.into(), info.name.clone(), info.advertise_addr.clone()).map_err(Status::already_exists)?;
+        if let Some(ip) = remote.map(|a| a.ip()) {
+            c.join_limiter.allow(ip, std::time::Instant::now()).map_err(Status::resource_exhausted)?;
+        }
+        let id = c.join(info.role.into(), info.name.clone(), info.advertise_addr.clone())?;
         if let Some(m) = c.members.get_mut(&id) {
             m.peer = peer;
         }

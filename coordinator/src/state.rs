@@ -149,6 +149,32 @@ impl ReportBounds {
     }
 }
 
+/// Why [`Core::join`] refused a Join.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum JoinRefused {
+    /// The run already has a live learner or perturber under another name: ALREADY_EXISTS.
+    Taken(String),
+    /// The run has [`crate::limits::MAX_MEMBERS`] live members: RESOURCE_EXHAUSTED.
+    Exhausted(String),
+}
+
+impl From<JoinRefused> for tonic::Status {
+    fn from(r: JoinRefused) -> Self {
+        match r {
+            JoinRefused::Taken(m) => tonic::Status::already_exists(m),
+            JoinRefused::Exhausted(m) => tonic::Status::resource_exhausted(m),
+        }
+    }
+}
+
+impl std::fmt::Display for JoinRefused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            JoinRefused::Taken(m) | JoinRefused::Exhausted(m) => f.write_str(m),
+        }
+    }
+}
+
 /// Mutable coordinator state (behind one mutex; every operation is short).
 #[derive(Debug)]
 pub struct Core {
@@ -157,6 +183,8 @@ pub struct Core {
     pub started: Instant,
     next_worker: u64,
     pub members: HashMap<u64, Member>,
+    /// Joins per peer address ([`crate::limits`]).
+    pub join_limiter: crate::limits::JoinLimiter,
     pub policies: BTreeMap<u64, Snapshot>,
     source: Arc<SceneSource>,
     /// The indices of D that sampling draws from, when some are left out.
@@ -250,6 +278,7 @@ impl Core {
             buffer_log: None,
             perturber_addr: None,
             perturber_stats: None,
+            join_limiter: crate::limits::JoinLimiter::default(),
             pagg: PerturberAgg::default(),
             drawn_from_buffer: 0,
             drawn_from_data: 0,
@@ -330,18 +359,24 @@ impl Core {
     /// another name while one is live is refused (a restarted worker joins under its old name
     /// and replaces its entry; a lapsed one expires after its lease). Without this any local
     /// process could take over the perturber's address and stop every perturbation.
-    pub fn join(&mut self, role: v1::Role, name: String, addr: Option<String>) -> Result<u64, String> {
+    pub fn join(&mut self, role: v1::Role, name: String, addr: Option<String>) -> Result<u64, JoinRefused> {
         if matches!(role, v1::Role::Learner | v1::Role::Perturber)
             && let Some((id, m)) = self.members.iter().find(|(_, m)| m.role == role && m.name != name)
         {
-            return Err(format!(
+            return Err(JoinRefused::Taken(format!(
                 "role: this run already has a live {} ({:?}, worker {id}); one per run (a restarted worker joins under its old name)",
                 role_name(role),
                 m.name
-            ));
+            )));
         }
         // A restarted worker re-joins under the same name: drop its old entry.
         self.members.retain(|_, m| !(m.name == name && m.role == role));
+        if self.members.len() >= crate::limits::MAX_MEMBERS {
+            return Err(JoinRefused::Exhausted(format!(
+                "this run has {} live members, the most it takes; a lapsed lease frees a place",
+                self.members.len()
+            )));
+        }
         let id = self.next_worker;
         self.next_worker += 1;
         let now = Instant::now();
@@ -782,7 +817,7 @@ mod tests {
         assert_ne!(a, a2, "actors are many");
         // A second perturber under another name would take over the perturbations.
         let e = c.join(v1::Role::Perturber, "evil".into(), Some("http://127.0.0.1:1".into())).unwrap_err();
-        assert!(e.contains("already has a live perturber"), "{e}");
+        assert!(matches!(&e, JoinRefused::Taken(m) if m.contains("already has a live perturber")), "{e}");
         assert_eq!(c.perturber_addr.as_deref(), Some("http://127.0.0.1:9"));
         assert!(c.join(v1::Role::Learner, "learner-x".into(), None).is_err());
         // A restart under the old name replaces the entry (and the address).
@@ -799,6 +834,19 @@ mod tests {
         c.expire();
         assert_eq!(c.perturber_addr, None);
         assert!(c.join(v1::Role::Perturber, "another".into(), None).is_ok(), "a lapsed one holds no slot");
+    }
+
+    #[test]
+    fn a_run_takes_at_most_max_members_and_a_rejoin_under_the_same_name_needs_no_place() {
+        let mut c = core(1000);
+        for i in 0..crate::limits::MAX_MEMBERS {
+            c.join(v1::Role::Actor, format!("actor-{i}"), None).unwrap();
+        }
+        let e = c.join(v1::Role::Actor, "one-too-many".into(), None).unwrap_err();
+        assert!(matches!(&e, JoinRefused::Exhausted(m) if m.contains("1024 live members")), "{e}");
+        assert_eq!(tonic::Status::from(e).code(), tonic::Code::ResourceExhausted);
+        // A restarted worker replaces its own entry, so it always gets back in.
+        c.join(v1::Role::Actor, "actor-7".into(), None).unwrap();
     }
 
     #[test]

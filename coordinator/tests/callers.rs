@@ -131,6 +131,8 @@ async fn lying_callers_are_refused_and_the_run_record_is_untouched() {
     expect("PushBuffer from an unknown worker", accepted(c.push_buffer(with(12345)).await), Code::NotFound);
     expect("PushBuffer from an actor", accepted(c.push_buffer(with(actor)).await), Code::PermissionDenied);
     expect("PushBuffer with object index 10⁹", accepted(c.push_buffer(with(perturber)).await), Code::InvalidArgument);
+    let huge = v1::PushBufferRequest { worker_id: perturber, ..push(0, vec![candidate(3, &"x".repeat(9 << 20), 1)]) };
+    expect("PushBuffer of 9 MiB (over the 8 MiB limit)", accepted(c.push_buffer(huge).await), Code::ResourceExhausted);
     // 3. PublishPolicy with garbage bytes (it crash-looped the learner and ended the run).
     expect("PublishPolicy of garbage bytes", publish(&mut c, learner, 3, vec![7u8; 4096]).await, Code::InvalidArgument);
     expect("PublishPolicy from an actor", publish(&mut c, actor, 3, snapshot(&cfg, 3)).await, Code::PermissionDenied);
@@ -179,6 +181,24 @@ async fn lying_callers_are_refused_and_the_run_record_is_untouched() {
         r.map(|r| r.into_inner().scenes.len() as u64)
     };
     expect("SampleScenes from an unknown worker", n(c.sample_scenes(sample(4242)).await), Code::NotFound);
+    // 7. A Join flood from one address: past the burst, RESOURCE_EXHAUSTED.
+    let burst = tpsp_coordinator::limits::JOIN_BURST;
+    let mut refused = None;
+    for i in 0..burst + 5 {
+        if let Err(s) = join(&mut c, v1::Role::Actor, &format!("flood-{i}"), "").await {
+            refused = Some((i, s));
+            break;
+        }
+    }
+    let (i, status) = refused.expect("a flood of Joins from one address is limited");
+    assert_eq!(status.code(), Code::ResourceExhausted, "{}", status.message());
+    assert!(i < burst, "refused after {i} of the flood");
+    table.push(format!(
+        "{:<62} {:?}: {}",
+        format!("Join #{} from one address in 10 s", burst + 1),
+        status.code(),
+        status.message()
+    ));
 
     // The run's record and counters are as they were; its own workers still get through.
     assert_eq!(std::fs::read(dir.join("metrics.csv")).unwrap(), metrics_before, "metrics.csv is unchanged");

@@ -265,12 +265,19 @@ async fn run(args: Args) -> Result<()> {
     let svc = PerturberService::new(core.clone(), token, Some(out_tx));
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<PerturberServer<PerturberService>>().await;
+    // Reflection names only what this server serves (the descriptor set also holds
+    // tpsp.v1.Coordinator), as the coordinator's does.
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(tpsp_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .with_service_name("tpsp.v1.Perturber")
+        .with_service_name("grpc.health.v1.Health")
+        .with_service_name("grpc.reflection.v1.ServerReflection")
         .build_v1()?;
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     eprintln!("perturber: mode {} serving on {bound}", mode.as_str());
     Server::builder()
+        .layer(tpsp_proto::size_limit::SizeStatusLayer)
         .add_service(health_service)
         .add_service(reflection)
         .add_service(PerturberServer::new(svc).max_decoding_message_size(16 << 20))

@@ -580,11 +580,20 @@ pub struct PerturberService {
     core: Arc<Mutex<PerturberCore>>,
     token: Option<String>,
     outcomes: Option<OutcomeSink>,
+    /// The stats as of the end of the last Perturb or ReportThreat, for a GetPerturberStats
+    /// that arrives while the core is busy (a G_φ update holds its lock for up to seconds).
+    last_stats: Arc<Mutex<v1::PerturberStats>>,
 }
 
 impl PerturberService {
     pub fn new(core: Arc<Mutex<PerturberCore>>, token: Option<String>, outcomes: Option<OutcomeSink>) -> Self {
-        PerturberService { core, token: token.filter(|t| !t.is_empty()), outcomes }
+        let last_stats = Arc::new(Mutex::new(Self::lock(&core).stats()));
+        PerturberService { core, token: token.filter(|t| !t.is_empty()), outcomes, last_stats }
+    }
+
+    /// Keep `stats` as the latest for [`Self::get_perturber_stats`].
+    fn remember(last: &Mutex<v1::PerturberStats>, stats: v1::PerturberStats) {
+        *last.lock().unwrap_or_else(|p| p.into_inner()) = stats;
     }
 
     fn lock(core: &Mutex<PerturberCore>) -> MutexGuard<'_, PerturberCore> {
@@ -602,9 +611,15 @@ impl v1::perturber_server::Perturber for PerturberService {
         self.authorize(&req)?;
         let core = self.core.clone();
         let req = req.into_inner();
-        let reply = tokio::task::spawn_blocking(move || Self::lock(&core).perturb(&req))
-            .await
-            .map_err(|e| Status::internal(format!("perturb task: {e}")))??;
+        let last = self.last_stats.clone();
+        let reply = tokio::task::spawn_blocking(move || {
+            let mut c = Self::lock(&core);
+            let reply = c.perturb(&req);
+            Self::remember(&last, c.stats());
+            reply
+        })
+        .await
+        .map_err(|e| Status::internal(format!("perturb task: {e}")))??;
         Ok(Response::new(reply))
     }
 
@@ -615,9 +630,15 @@ impl v1::perturber_server::Perturber for PerturberService {
         self.authorize(&req)?;
         let core = self.core.clone();
         let req = req.into_inner();
-        let out = tokio::task::spawn_blocking(move || Self::lock(&core).report(req))
-            .await
-            .map_err(|e| Status::internal(format!("report task: {e}")))??;
+        let last = self.last_stats.clone();
+        let out = tokio::task::spawn_blocking(move || {
+            let mut c = Self::lock(&core);
+            let out = c.report(req);
+            Self::remember(&last, c.stats());
+            out
+        })
+        .await
+        .map_err(|e| Status::internal(format!("report task: {e}")))??;
         let accepted = out.accepted;
         if let Some(tx) = &self.outcomes
             && (!out.batches.is_empty() || !out.candidates.is_empty() || out.stale > 0)
@@ -631,7 +652,19 @@ impl v1::perturber_server::Perturber for PerturberService {
         &self,
         _req: Request<v1::GetPerturberStatsRequest>,
     ) -> Result<Response<v1::PerturberStats>, Status> {
-        Ok(Response::new(Self::lock(&self.core).stats()))
+        // The core's lock is held for a whole G_φ update (up to seconds on 2 cores), and
+        // waiting for it here blocked the async runtime (issue #13: a median of 206 ms, up to
+        // 1.7 s). Fresh stats when the core is free; the ones of the last Perturb or
+        // ReportThreat when it is busy. Never a wait.
+        let stats = match self.core.try_lock() {
+            Ok(c) => c.stats(),
+            Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner().stats(),
+            Err(std::sync::TryLockError::WouldBlock) => {
+                return Ok(Response::new(self.last_stats.lock().unwrap_or_else(|p| p.into_inner()).clone()));
+            }
+        };
+        Self::remember(&self.last_stats, stats.clone());
+        Ok(Response::new(stats))
     }
 }
 

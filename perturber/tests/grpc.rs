@@ -66,3 +66,66 @@ async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
     let stats = client.get_perturber_stats(v1::GetPerturberStatsRequest {}).await.unwrap().into_inner();
     assert_eq!((stats.mode.as_str(), stats.reports, stats.perturbations), ("tpsp_no_pa", 1, 4));
 }
+
+/// GetPerturberStats never waits for a busy core (a G_φ update holds its lock for up to
+/// seconds): it answers with the stats of the last Perturb at once. And a request over the
+/// server's size limit gets RESOURCE_EXHAUSTED, gRPC's code for it, not tonic's OUT_OF_RANGE.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stats_answer_while_the_core_is_busy_and_oversize_is_resource_exhausted() {
+    let mut cfg = RunConfig::default();
+    cfg.perturber.enabled = true;
+    cfg.perturber.mode = "random".into();
+    cfg.run.scenes = "gen:*@0..10".into();
+    let source = Arc::new(SceneSource::parse(&cfg.run.scenes).unwrap());
+    let core = Arc::new(Mutex::new(PerturberCore::new(cfg, source.clone()).unwrap()));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let svc = PerturberService::new(core.clone(), None, None);
+    tokio::spawn(async move {
+        tonic::transport::Server::builder()
+            .layer(tpsp_proto::size_limit::SizeStatusLayer)
+            .add_service(PerturberServer::new(svc).max_decoding_message_size(4 << 10))
+            .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener))
+            .await
+    });
+    let mut client = loop {
+        match PerturberClient::connect(format!("http://{addr}")).await {
+            Ok(c) => break c,
+            Err(_) => tokio::time::sleep(std::time::Duration::from_millis(50)).await,
+        }
+    };
+    let scene =
+        |i: u64| v1::SceneAssignment { scene_id: source.id(i as usize).unwrap(), seed: i, scene_index: i, base: None };
+    client
+        .perturb(v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: (0..3).map(scene).collect() })
+        .await
+        .unwrap();
+
+    // Hold the core's lock for 3 s on another thread, as an update would.
+    let (held_tx, held_rx) = std::sync::mpsc::channel();
+    let busy = core.clone();
+    let holder = std::thread::spawn(move || {
+        let _guard = busy.lock().unwrap();
+        held_tx.send(()).unwrap();
+        std::thread::sleep(std::time::Duration::from_secs(3));
+    });
+    held_rx.recv().unwrap();
+    let t0 = std::time::Instant::now();
+    let stats = client.get_perturber_stats(v1::GetPerturberStatsRequest {}).await.unwrap().into_inner();
+    let waited = t0.elapsed();
+    assert!(waited < std::time::Duration::from_secs(1), "GetPerturberStats waited {waited:?} for the core");
+    assert_eq!((stats.mode.as_str(), stats.perturbations), ("random", 3), "the stats of the last Perturb");
+    holder.join().unwrap();
+
+    // 200 scene ids of 64 bytes: well over the 4 KiB limit.
+    let long = v1::SceneAssignment { scene_id: "x".repeat(64), seed: 0, scene_index: 0, base: None };
+    let e = client
+        .perturb(v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: vec![long; 200] })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("the limit is: 4096 bytes"), "{}", e.message());
+    // Still serving.
+    let stats = client.get_perturber_stats(v1::GetPerturberStatsRequest {}).await.unwrap().into_inner();
+    assert_eq!(stats.perturbations, 3);
+}

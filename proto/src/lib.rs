@@ -6,6 +6,7 @@
 //! - [`shm`]: the iceoryx2 transport that moves chunk bytes from actors to the learner on one host.
 //! - [`convert`]: checked conversions from protobuf messages into domain types, whose errors become
 //!   `INVALID_ARGUMENT`.
+//! - [`size_limit`]: RESOURCE_EXHAUSTED (not tonic's OUT_OF_RANGE) for a request over a server's size limit.
 #![forbid(unsafe_code)]
 
 pub mod chunk;
@@ -14,6 +15,7 @@ pub mod config;
 pub mod convert;
 pub mod lifetime;
 pub mod shm;
+pub mod size_limit;
 pub mod telemetry;
 pub mod tensorboard;
 

@@ -53,6 +53,16 @@ pub use error::{ChunkError, ChunkErrorKind};
 pub use view::{ChunkView, Expectation};
 pub use writer::{ChunkMeta, ChunkWriter};
 
+/// FNV-1a of the run id: the `run_id_hash` in chunk headers (`JoinReply.run_id_hash`).
+pub fn run_id_hash(run_id: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in run_id.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100_0000_01b3);
+    }
+    h
+}
+
 #[cfg(not(target_endian = "little"))]
 compile_error!("the trajectory chunk layout is little-endian and is cast in place; big-endian hosts are unsupported");
 
