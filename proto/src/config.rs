@@ -363,6 +363,55 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
     }
 }
 
+/// Every key of `root` that does not deserialize on its own, each with its message, joined with
+/// "; " (serde stops at the first): each leaf is set alone into the default config and
+/// deserialized. `None` when no single key fails (then only a combination does, and the caller
+/// reports serde's own error).
+fn every_type_error(root: &toml::Table) -> Option<String> {
+    fn leaves(
+        prefix: &str,
+        t: &toml::Table,
+        out: &mut Vec<(String, Vec<String>, toml::Value)>,
+        path: &mut Vec<String>,
+    ) {
+        for (k, v) in t {
+            path.push(k.clone());
+            let name = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+            match v {
+                toml::Value::Table(sub) if !sub.is_empty() => leaves(&name, sub, out, path),
+                _ => out.push((name, path.clone(), v.clone())),
+            }
+            path.pop();
+        }
+    }
+    let defaults: toml::Table = RunConfig::default().to_toml().parse().ok()?;
+    let mut all = Vec::new();
+    leaves("", root, &mut all, &mut Vec::new());
+    let mut errors = Vec::new();
+    for (name, path, value) in all {
+        let mut probe = defaults.clone();
+        let mut at = &mut probe;
+        for k in &path[..path.len() - 1] {
+            let entry = at.entry(k.clone()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            if !entry.is_table() {
+                *entry = toml::Value::Table(toml::Table::new());
+            }
+            let toml::Value::Table(next) = entry else { unreachable!("made a table above") };
+            at = next;
+        }
+        at.insert(path[path.len() - 1].clone(), value);
+        if let Err(e) = probe.try_into::<RunConfig>() {
+            let msg = e.to_string();
+            let msg = msg.trim();
+            let line = if msg.contains(&name) { msg.to_string() } else { format!("{name}: {msg}") };
+            if !errors.contains(&line) {
+                errors.push(line);
+            }
+        }
+    }
+    (!errors.is_empty()).then(|| errors.join("; "))
+}
+
 impl RunConfig {
     /// Parse layered TOML texts (later ones override earlier ones), then `key=value` overrides.
     pub fn from_layers(layers: &[&str], sets: &[String]) -> Result<RunConfig, ConfigError> {
@@ -386,7 +435,13 @@ impl RunConfig {
                 s.split_once('=').ok_or_else(|| ConfigError::Parse(format!("--set {s:?}: expected key=value")))?;
             set_key(&mut root, k.trim(), v.trim()).map_err(ConfigError::Parse)?;
         }
-        let cfg: RunConfig = root.try_into().map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
+        let cfg: RunConfig = match root.clone().try_into() {
+            Ok(cfg) => cfg,
+            Err(e) => {
+                let e: toml::de::Error = e;
+                return Err(ConfigError::Parse(every_type_error(&root).unwrap_or_else(|| e.to_string())));
+            }
+        };
         cfg.validate()?;
         Ok(cfg)
     }
@@ -636,6 +691,18 @@ mod tests {
             assert!(e.contains(k), "{e}");
         }
         assert!(RunConfig::from_layers(&["[learner]\nbogus = 1"], &[]).is_err());
+        // Type errors and unknown keys are reported all at once too, each with its key, where
+        // serde alone stops at the first.
+        let e = RunConfig::from_layers(
+            &["[learner]\nbogus = 1\nlr = \"fast\"\n[actor]\nnum_envs = -3\n[sim.reward]\ngoal = [1]\n"],
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
+        for k in ["learner.bogus", "learner.lr", "actor.num_envs", "sim.reward.goal"] {
+            assert!(e.contains(k), "{k} missing from: {e}");
+        }
+        assert_eq!(e.matches("; ").count(), 3, "four problems, four messages: {e}");
         let e = RunConfig::from_layers(
             &[""],
             &["perturber.mode=bogus".into(), "buffer.p_end=2".into(), "perturber.z_max.obj_dv=1.5".into()],
