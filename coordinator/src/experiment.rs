@@ -116,6 +116,60 @@ pub fn steps_to_reach(pts: &[CurvePoint], target: f64, window: usize) -> Option<
     trailing_mean(pts, window).into_iter().skip(window.saturating_sub(1)).find(|p| p.2 <= target).map(|p| (p.0, p.1))
 }
 
+/// The means of a curve's values over its first, middle and last third of points (`None` for
+/// fewer than 3 points).
+pub fn thirds(pts: &[CurvePoint]) -> Option<[f64; 3]> {
+    let n = pts.len();
+    if n < 3 {
+        return None;
+    }
+    let mean = |a: usize, b: usize| pts[a..b].iter().map(|p| p.2).sum::<f64>() / (b - a) as f64;
+    Some([mean(0, n / 3), mean(n / 3, 2 * n / 3), mean(2 * n / 3, n)])
+}
+
+/// "m ± h" with `digits` decimals (or "m" for one seed).
+fn fmt_pm_digits(v: &[f64], digits: usize) -> String {
+    match seed_interval(v) {
+        (m, _) if m.is_nan() => "—".into(),
+        (m, Some(h)) => format!("{m:.digits$} ± {h:.digits$}"),
+        (m, None) => format!("{m:.digits$}"),
+    }
+}
+
+/// The "G_φ and B over training" table: for each config that perturbs (its cells report
+/// Δξ), the mean Δξ per batch over each third of the run, ξ of the perturbed rollouts over
+/// the last third, and |B| and p_B at the end, each a mean over seeds.
+fn perturbation_table(by: &BTreeMap<&str, Vec<&CellResult>>, order: &[String]) -> Option<String> {
+    let mut s = String::from(
+        "| config | seeds | Δξ, first third | Δξ, middle third | Δξ, last third | ξ perturbed, last third | size of B at the end | p_B at the end |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    let mut any = false;
+    for name in order {
+        let Some(rs) = by.get(name.as_str()) else { continue };
+        let parts: Vec<[f64; 3]> = rs.iter().filter_map(|r| thirds(&curve(&r.metrics, "delta_xi"))).collect();
+        if parts.is_empty() {
+            continue;
+        }
+        any = true;
+        let third = |i: usize| parts.iter().map(|p| p[i]).collect::<Vec<f64>>();
+        let last = |column: &str| -> Vec<f64> {
+            rs.iter().filter_map(|r| curve(&r.metrics, column).last().map(|p| p.2)).collect()
+        };
+        let xi_last: Vec<f64> = rs.iter().filter_map(|r| thirds(&curve(&r.metrics, "xi_per")).map(|t| t[2])).collect();
+        s.push_str(&format!(
+            "| {name} | {} | {} | {} | {} | {} | {} | {} |\n",
+            parts.len(),
+            fmt_pm_digits(&third(0), 4),
+            fmt_pm_digits(&third(1), 4),
+            fmt_pm_digits(&third(2), 4),
+            fmt_pm_digits(&xi_last, 3),
+            fmt_pm_digits(&last("buffer_size"), 0),
+            fmt_pm_digits(&last("p_buffer"), 2),
+        ));
+    }
+    any.then_some(s)
+}
+
 /// Points of the grid's rate curves: the training at-fault collision, collision and off-road
 /// rates, and the learning-curve columns drawn in Fig. 3.
 pub const TARGET_COLUMN: &str = "collision_at_fault";
@@ -250,6 +304,15 @@ pub fn summary(results: &[CellResult], order: &[String], env_steps: u64, baselin
             s.push_str(&format!("| {name} | {}/{} | {steps} | {km} |\n", hits.len(), rs.len()));
         }
     }
+    if let Some(t) = perturbation_table(&by, order) {
+        s.push_str(
+            "\n## G_φ and buffer B over training\n\nFrom each cell's `metrics.csv`: the mean Δξ = ξ(perturbed) − ξ(original) \
+             of G_φ's paired batches over the first, middle and last third of the run (the signal G_φ is trained on; \
+             > 0 means its perturbations raise the threat of π_θ̄'s rollouts), ξ of the perturbed rollouts over the last \
+             third, and the buffer's size and sampling share at the end. Mean over seeds ± 95% t-interval.\n\n",
+        );
+        s.push_str(&t);
+    }
     // The ordering found, by stage-2 NC.
     let mut nc2: Vec<(String, f64, Option<f64>)> = order
         .iter()
@@ -311,6 +374,10 @@ mod tests {
         assert_eq!(steps_to_reach(&early, 0.1, 2), None);
         // The final value: the mean of the last 40% (2 of 5 points) = 0.15.
         assert!((final_value(&pts, 0.4).unwrap() - 0.15).abs() < 1e-12);
+        // Thirds of 5 points: [0..1], [1..3], [3..5] = 0.5, 0.35, 0.15.
+        let t = thirds(&pts).unwrap();
+        assert!((t[0] - 0.5).abs() < 1e-12 && (t[1] - 0.35).abs() < 1e-12 && (t[2] - 0.15).abs() < 1e-12, "{t:?}");
+        assert_eq!(thirds(&pts[..2]), None);
     }
 
     #[test]
@@ -350,5 +417,33 @@ mod tests {
         assert!(s.contains("## The validation-selected policies"), "{s}");
         assert!(s.contains("a-s1 v300 of v900"), "{s}");
         assert!(s.contains("| a | 1 | 98.0 |"), "{s}");
+        assert!(!s.contains("G_φ and buffer B"), "no Δξ in these cells, no table: {s}");
+    }
+
+    #[test]
+    fn the_perturbation_table_gives_dxi_by_thirds_and_b_at_the_end() {
+        let col = |n: &str| crate::rundir::METRICS_COLUMNS.iter().position(|c| *c == n).unwrap();
+        // Six versions; Δξ only on every other one (the versions with a G_φ batch), as in a run.
+        let rows: Vec<Vec<Option<f64>>> = (0..6)
+            .map(|i| {
+                let mut r = vec![None; crate::rundir::METRICS_COLUMNS.len()];
+                r[col("env_steps")] = Some(1e6 * (i + 1) as f64);
+                r[col("km")] = Some(10.0 * (i + 1) as f64);
+                r[col("buffer_size")] = Some(100.0 * i as f64);
+                r[col("p_buffer")] = Some(0.1 * i as f64);
+                if i % 2 == 1 {
+                    r[col("delta_xi")] = Some([0.01, -0.02, 0.04][i / 2]);
+                    r[col("xi_per")] = Some([0.1, 0.2, 0.3][i / 2]);
+                }
+                r
+            })
+            .collect();
+        let bench = serde_json::json!({"policy_version": 6, "stage1": {"report": {"nc": 90.0}}});
+        let cell = Cell { config: "t".into(), path: "t.toml".into(), seed: 1 };
+        let rs = vec![CellResult { cell, bench, selected: None, metrics: rows }];
+        let s = summary(&rs, &["t".into()], 6_000_000, "t");
+        assert!(s.contains("## G_φ and buffer B over training"), "{s}");
+        // Thirds of the three Δξ points: 0.01, −0.02, 0.04; ξ over the last third 0.3; B 500 at p_B 0.50.
+        assert!(s.contains("| t | 1 | 0.0100 | -0.0200 | 0.0400 | 0.300 | 500 | 0.50 |"), "{s}");
     }
 }

@@ -120,6 +120,16 @@ pub fn experiment(
         if !status.success() {
             bail!("{tag}: training failed ({status}); see {}", dir.join("up.log").display());
         }
+        // An interrupted `up` (SIGINT, SIGTERM) stops gracefully and exits 0: only a run that
+        // reached the budget is a finished cell.
+        let trained = trained_env_steps(&run.join("metrics.csv"));
+        if trained < budget {
+            bail!(
+                "{tag}: the run stopped at {trained} of {budget} env steps (interrupted?); the cell is not finished \
+                 and starts again the next time (see {})",
+                dir.join("up.log").display()
+            );
+        }
         let latest = std::fs::read_to_string(run.join("checkpoints/latest"))
             .with_context(|| format!("{tag}: no checkpoints/latest in {}", run.display()))?;
         let policy = run.join(format!("checkpoints/policy-v{}.safetensors", latest.trim()));
@@ -146,6 +156,15 @@ pub fn experiment(
         out.join("fig3.png").display()
     );
     Ok(())
+}
+
+/// The env steps of the last row of a run's `metrics.csv` (0 when it has none).
+fn trained_env_steps(metrics: &Path) -> u64 {
+    let at = tpsp_coordinator::rundir::METRICS_COLUMNS.iter().position(|c| *c == "env_steps");
+    tpsp_coordinator::rundir::RunDir::read_metrics(metrics)
+        .ok()
+        .and_then(|rows| rows.iter().rev().find_map(|r| r.get(at?).copied().flatten()))
+        .map_or(0, |v| v as u64)
 }
 
 /// Select the cell's policy on validation ([`crate::select_run::select`], under the config its
