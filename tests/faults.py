@@ -6,7 +6,10 @@ one after another,
   2. kill -9 of the perturber          (restarted; G_phi from its checkpoint, perturber.csv numbering on)
   3. kill -9 of an actor               (restarted)
   4. SIGSTOP of an actor past its lease, then SIGCONT (it must join again)
-  5. kill -9 of the coordinator, then `coordinator up --resume` (no orphans may hold a port)
+  5. corrupted chunks written through iceoryx2 to the running learner (`actor inject-chunk`: a NaN
+     reward, an action out of range, a wrong magic, random bytes): each refused and counted in
+     metrics.csv's dropped_bad, and the run goes on
+  6. kill -9 of the coordinator, then `coordinator up --resume` (no orphans may hold a port)
 
 and prints, for each, the versions lost (the latest version before the fault minus the learner's
 last checkpoint, which a restarted learner goes on from), B entries lost, rows repeated in metrics.csv (a version twice, or env steps going
@@ -159,7 +162,27 @@ def main():
     rep, _ = repeated_rows(run_dir)
     table.append(("SIGSTOP actor 6 s (lease 3 s), SIGCONT", 0, 0, rep, "did not join again" if t is None else f"{t:.1f}"))
 
-    # 5. kill -9 of the coordinator: its children must go; then --resume.
+    # 5. Corrupted chunks through iceoryx2: refused, counted, and the run goes on.
+    time.sleep(5)
+    s0 = stats(bin_dir, addr)
+    b0 = s0.get("buffer_size", 0)
+    bad = lambda: sum(int(r.get("dropped_bad") or 0) for r in metrics_rows(run_dir))
+    bad0, kinds = bad(), ["nan", "actions", "magic", "garbage"]
+    t0 = time.time()
+    for i, kind in enumerate(kinds):
+        out = subprocess.run([f"{bin_dir}/actor", "inject-chunk", "--run-id", s0["run_id"], "--config",
+                              os.path.join(run_dir, "config.toml"), "--kind", kind, "--actor-id", str(4000 + i)],
+                             capture_output=True, text=True, timeout=60)
+        if out.returncode != 0:
+            print(f"inject-chunk --kind {kind} failed: {out.stderr.strip()}", flush=True)
+    t, s1 = wait_for(lambda: bad() >= bad0 + len(kinds) and (s := stats(bin_dir, addr))
+                     and s["policy_version"] > s0["policy_version"] + 1 and s, 90)
+    rep, _ = repeated_rows(run_dir)
+    table.append((f"{len(kinds)} corrupted chunks over iceoryx2", 0, max(0, b0 - (s1 or {}).get("buffer_size", b0)), rep,
+                  f"not refused and counted (dropped_bad +{bad() - bad0})" if t is None
+                  else f"{time.time() - t0:.1f} (dropped_bad +{bad() - bad0}, the run went on)"))
+
+    # 6. kill -9 of the coordinator: its children must go; then --resume.
     time.sleep(8)
     s0 = stats(bin_dir, addr)
     kids = children(coord.pid)

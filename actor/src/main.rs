@@ -132,6 +132,31 @@ enum Cmd {
         #[command(flatten)]
         sim: BenchSim,
     },
+    /// Fault injection (tests/faults.py): publish corrupted chunks to a running learner over
+    /// iceoryx2, as a rogue or broken local process could. The learner must refuse each one,
+    /// count it in metrics.csv's dropped_bad, and go on.
+    InjectChunk {
+        /// The run id (`coordinator stats --json`'s run_id).
+        #[arg(long)]
+        run_id: String,
+        /// nan (a valid header, a NaN reward) | actions (an action index out of range) |
+        /// magic (a wrong magic number) | garbage (random bytes).
+        #[arg(long, default_value = "nan")]
+        kind: String,
+        /// The run's config.toml, for the observation size D of its chunks (a wrong D would be
+        /// refused as a bad shape before any value is read).
+        #[arg(long, required_unless_present = "obs_dim")]
+        config: Option<std::path::PathBuf>,
+        /// D itself, instead of --config.
+        #[arg(long)]
+        obs_dim: Option<usize>,
+        #[arg(long, default_value_t = 1)]
+        count: u32,
+        /// The actor id to publish as (its own iceoryx2 service; ids of the run's actors are
+        /// 0..num_actors).
+        #[arg(long, default_value_t = 4000)]
+        actor_id: u32,
+    },
 }
 
 /// How `bench` and `stage2-search` simulate (the method configs' settings by default).
@@ -200,8 +225,63 @@ fn main() -> std::process::ExitCode {
             stage2_search(&policy, &scenes, cfg, &out, &sim)
         }
         Cmd::Render { policy, scene, z, note, out, sim } => render(&policy, &scene, &z, note.as_deref(), &out, &sim),
+        Cmd::InjectChunk { run_id, kind, config, obs_dim, count, actor_id } => {
+            inject_chunk(&run_id, &kind, config.as_deref(), obs_dim, count, actor_id)
+        }
     };
     exit(result)
+}
+
+/// `actor inject-chunk`: publish `count` corrupted chunks of `kind` on the run's iceoryx2
+/// transport as actor `actor_id`.
+fn inject_chunk(
+    run_id: &str,
+    kind: &str,
+    config: Option<&std::path::Path>,
+    obs_dim: Option<usize>,
+    count: u32,
+    actor_id: u32,
+) -> Result<()> {
+    use tpsp_proto::chunk::{AlignedBuf, CHUNK_MAGIC};
+    let obs_dim = match (obs_dim, config) {
+        (Some(d), _) => d,
+        (None, Some(path)) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            RunConfig::from_layers(&[&text], &[])?.sim.obs.dim()
+        }
+        (None, None) => anyhow::bail!("give --config or --obs-dim"),
+    };
+    let layout = ChunkLayout::new(2, 4, obs_dim)?;
+    let mut buf = AlignedBuf::zeroed(layout.total_bytes());
+    let meta =
+        ChunkMeta { run_id_hash: tpsp_proto::chunk::run_id_hash(run_id), actor_id, policy_version: 1, seq_no: 0 };
+    let mut w = ChunkWriter::new(buf.as_bytes_mut(), layout, &meta)?;
+    match kind {
+        "nan" => w.reward_row_mut(1)[0] = f32::NAN,
+        "actions" => w.actions_row_mut(2)[1] = u16::MAX,
+        "magic" | "garbage" => {}
+        other => anyhow::bail!("--kind {other:?}: expected nan, actions, magic or garbage"),
+    }
+    w.finish();
+    let mut bytes = buf.as_bytes().to_vec();
+    match kind {
+        "magic" => bytes[..4].copy_from_slice(&(CHUNK_MAGIC ^ 0xffff).to_le_bytes()),
+        "garbage" => {
+            let mut rng = tpsp_sim::rng::Rng::new(u64::from(actor_id));
+            bytes.iter_mut().for_each(|b| *b = (rng.next_u64() >> 56) as u8);
+        }
+        _ => {}
+    }
+    let mut publisher = ChunkPublisher::open(run_id, actor_id, bytes.len())
+        .with_context(|| format!("opening the iceoryx2 transport of run {run_id:?}"))?;
+    for i in 0..count {
+        publisher.publish_copy(&bytes).with_context(|| format!("publishing corrupted chunk {}", i + 1))?;
+    }
+    // The samples live in this publisher's shared memory: keep it open while the learner,
+    // between its updates, gets to them.
+    std::thread::sleep(Duration::from_secs(5));
+    println!("published {count} {kind} chunk(s) of {} bytes to run {run_id} as actor {actor_id}", bytes.len());
+    Ok(())
 }
 
 fn exit(result: Result<()>) -> std::process::ExitCode {
