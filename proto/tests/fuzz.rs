@@ -4,7 +4,7 @@
 //! whatever is accepted is usable (a parsed chunk's every slice can be read).
 //!
 //! `TPSP_FUZZ_CASES` sets the number of cases per property (256 by default, for CI); the
-//! issue #13 figure is `TPSP_FUZZ_CASES=10000 cargo test --release -p tpsp-proto --test fuzz`.
+//! issue #13 figure is `TPSP_FUZZ_CASES=10000 cargo test -p tpsp-proto --test fuzz`.
 
 use proptest::prelude::*;
 use prost::Message;

@@ -4,7 +4,7 @@
 //! with an error; nothing panics.
 //!
 //! `TPSP_FUZZ_CASES` sets the number of cases per property (256 by default, for CI); the
-//! issue #13 figure is `TPSP_FUZZ_CASES=10000 cargo test --release -p tpsp-sim --test fuzz`.
+//! issue #13 figure is `TPSP_FUZZ_CASES=10000 cargo test -p tpsp-sim --test fuzz`.
 
 use proptest::prelude::*;
 use std::sync::OnceLock;
