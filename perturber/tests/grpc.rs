@@ -10,29 +10,40 @@ use tpsp_proto::v1::perturber_client::PerturberClient;
 use tpsp_proto::v1::perturber_server::PerturberServer;
 use tpsp_sim::source::SceneSource;
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
+type Core = Arc<Mutex<PerturberCore>>;
+type Client = PerturberClient<tonic::transport::Channel>;
+
+/// A perturber of `mode` on `gen:*@0..10`, served on a free loopback port as the perturber
+/// binary serves it (the size-status layer, a decoding limit of `max_bytes`).
+async fn serve(mode: &str, max_bytes: usize) -> (Core, Arc<SceneSource>, Client) {
     let mut cfg = RunConfig::default();
     cfg.perturber.enabled = true;
-    cfg.perturber.mode = "tpsp_no_pa".into();
+    cfg.perturber.mode = mode.into();
     cfg.run.scenes = "gen:*@0..10".into();
     let source = Arc::new(SceneSource::parse(&cfg.run.scenes).unwrap());
     let core = Arc::new(Mutex::new(PerturberCore::new(cfg, source.clone()).unwrap()));
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
-    let svc = PerturberService::new(core, None, None);
+    let svc = PerturberService::new(core.clone(), None, None);
     tokio::spawn(async move {
         tonic::transport::Server::builder()
-            .add_service(PerturberServer::new(svc))
+            .layer(tpsp_proto::size_limit::SizeStatusLayer)
+            .add_service(PerturberServer::new(svc).max_decoding_message_size(max_bytes))
             .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener))
             .await
     });
-    let mut client = loop {
+    let client = loop {
         match PerturberClient::connect(format!("http://{addr}")).await {
             Ok(c) => break c,
             Err(_) => tokio::time::sleep(std::time::Duration::from_millis(50)).await,
         }
     };
+    (core, source, client)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
+    let (_core, source, mut client) = serve("tpsp_no_pa", 16 << 20).await;
     let scene =
         |i: u64| v1::SceneAssignment { scene_id: source.id(i as usize).unwrap(), seed: i, scene_index: i, base: None };
     let reply = client
@@ -72,28 +83,7 @@ async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
 /// server's size limit gets RESOURCE_EXHAUSTED, gRPC's code for it, not tonic's OUT_OF_RANGE.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stats_answer_while_the_core_is_busy_and_oversize_is_resource_exhausted() {
-    let mut cfg = RunConfig::default();
-    cfg.perturber.enabled = true;
-    cfg.perturber.mode = "random".into();
-    cfg.run.scenes = "gen:*@0..10".into();
-    let source = Arc::new(SceneSource::parse(&cfg.run.scenes).unwrap());
-    let core = Arc::new(Mutex::new(PerturberCore::new(cfg, source.clone()).unwrap()));
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let svc = PerturberService::new(core.clone(), None, None);
-    tokio::spawn(async move {
-        tonic::transport::Server::builder()
-            .layer(tpsp_proto::size_limit::SizeStatusLayer)
-            .add_service(PerturberServer::new(svc).max_decoding_message_size(4 << 10))
-            .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener))
-            .await
-    });
-    let mut client = loop {
-        match PerturberClient::connect(format!("http://{addr}")).await {
-            Ok(c) => break c,
-            Err(_) => tokio::time::sleep(std::time::Duration::from_millis(50)).await,
-        }
-    };
+    let (core, source, mut client) = serve("random", 4 << 10).await;
     let scene =
         |i: u64| v1::SceneAssignment { scene_id: source.id(i as usize).unwrap(), seed: i, scene_index: i, base: None };
     client
