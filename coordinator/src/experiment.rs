@@ -67,11 +67,7 @@ pub fn seed_interval(v: &[f64]) -> (f64, Option<f64>) {
 
 /// "m ± h" (or "m" for one seed).
 pub fn fmt_pm(v: &[f64]) -> String {
-    match seed_interval(v) {
-        (m, _) if m.is_nan() => "—".into(),
-        (m, Some(h)) => format!("{m:.1} ± {h:.1}"),
-        (m, None) => format!("{m:.1}"),
-    }
+    fmt_pm_digits(v, 1)
 }
 
 /// One point of a training curve: env steps, km driven, value.
