@@ -381,7 +381,7 @@ fn plan_episode(
     s: &v1::SceneAssignment,
     item: Option<&v1::PerturbItem>,
     sim: &tpsp_sim::SimConfig,
-) -> Result<Planned> {
+) -> Result<(Planned, EpisodeTag)> {
     let scene = source.get(s.scene_index as usize)?;
     let base = match &s.base {
         Some(b) => tpsp_proto::convert::perturbation_from_proto(b).context("the assignment's base z")?,
@@ -406,7 +406,16 @@ fn plan_episode(
         }),
         _ => None,
     };
-    Ok(Planned { start: EpisodeStart::new(init, s.seed), pair })
+    let tag = EpisodeTag { scene_id: s.scene_id.clone(), perturbed: !z.is_zero() };
+    Ok((Planned { start: EpisodeStart::new(init, s.seed), pair }, tag))
+}
+
+/// What an episode's report says about its start: the scene, and whether it ran under a
+/// perturbation (the schedule gate counts only the episodes that did not).
+#[derive(Clone, Debug, Default)]
+struct EpisodeTag {
+    scene_id: String,
+    perturbed: bool,
 }
 
 /// Messages from the control-plane thread to the sim loop.
@@ -414,10 +423,11 @@ enum Control {
     Policy(u64, Vec<u8>),
 }
 
-fn episode_summary(f: &FinishedEpisode, scene_id: &str, version: u64) -> v1::EpisodeSummary {
+fn episode_summary(f: &FinishedEpisode, tag: &EpisodeTag, version: u64) -> v1::EpisodeSummary {
     let m = f.metrics.unwrap_or_default();
     v1::EpisodeSummary {
-        scene_id: scene_id.to_string(),
+        scene_id: tag.scene_id.clone(),
+        perturbed: tag.perturbed,
         policy_version: version,
         episode_return: f.ego_return,
         length: f.length,
@@ -479,7 +489,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     let (ctl_tx, ctl_rx) = mpsc::channel::<Control>();
     let prefetch = (a.scene_prefetch as usize).max(1);
-    let (scene_tx, mut scene_rx) = tokio::sync::mpsc::channel::<(Planned, String)>(prefetch * 2);
+    let (scene_tx, mut scene_rx) = tokio::sync::mpsc::channel::<(Planned, EpisodeTag)>(prefetch * 2);
     let (report_tx, mut report_rx) = tokio::sync::mpsc::unbounded_channel::<(Vec<v1::EpisodeSummary>, u64)>();
     let (threat_tx, mut threat_rx) = tokio::sync::mpsc::unbounded_channel::<Vec<v1::ThreatReport>>();
     // The policy version the sim loop collects with, and the perturber's address (from heartbeats).
@@ -579,7 +589,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                         match plan_episode(&source, &s, item.as_ref(), &sim_cfg) {
                             Ok(planned) => {
                                 // Waits while the queue is full.
-                                if scene_tx.send((planned, s.scene_id)).await.is_err() {
+                                if scene_tx.send(planned).await.is_err() {
                                     return;
                                 }
                             }
@@ -593,14 +603,14 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
 
     // The sim loop. `scene_ids[e]` names env e's current scene; when an episode ends the hook
     // moves the old id to `ended_ids` (hook calls come in the same order as `finished`).
-    let mut scene_ids: Vec<String> = vec![String::new(); num_envs];
-    let mut ended_ids: Vec<String> = Vec::new();
+    let mut scene_ids: Vec<EpisodeTag> = vec![EpisodeTag::default(); num_envs];
+    let mut ended_ids: Vec<EpisodeTag> = Vec::new();
     let stop_sim = stop.clone();
     // Set once the scene queue closed while stopping; the chunk being filled is then dropped.
     let scenes_closed = std::sync::atomic::AtomicBool::new(false);
     // Any plan seen, kept once: the stand-in episode for envs that reset after the queue closed.
     let mut stand_in: Option<Planned> = None;
-    let mut next = |e: usize, ids: &mut Vec<String>, ended: Option<&mut Vec<String>>| -> Planned {
+    let mut next = |e: usize, ids: &mut Vec<EpisodeTag>, ended: Option<&mut Vec<EpisodeTag>>| -> Planned {
         let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.scene_wait").entered();
         let got = if scenes_closed.load(Ordering::Relaxed) { None } else { scene_rx.blocking_recv() };
         drop(wait);

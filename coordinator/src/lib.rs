@@ -10,6 +10,7 @@ pub mod buffer;
 pub mod experiment;
 pub mod http;
 pub mod ladder;
+pub mod gate;
 pub mod limits;
 pub mod plot;
 pub mod rundir;

@@ -12,6 +12,7 @@ use tpsp_sim::text::{GLYPH_H, PX, draw_text, text_width};
 pub const PLOTTED: &[&str] = &[
     "return",
     "goal_rate",
+    "goal_rate_original",
     "collision_rate",
     "collision_at_fault",
     "collision_rear_ended",
@@ -26,6 +27,7 @@ pub const PLOTTED: &[&str] = &[
     "lambda",
     "buffer_size",
     "p_buffer",
+    "schedule_progress",
     "entropy",
     "value_loss",
     "approx_kl",

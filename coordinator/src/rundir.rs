@@ -53,6 +53,8 @@ pub const METRICS_COLUMNS: &[&str] = &[
     "dropped_stale",
     "dropped_bad",
     "learner_samples_per_s",
+    "goal_rate_original",
+    "schedule_progress",
 ];
 
 /// The TensorBoard tag of a `metrics.csv` column: `ppo/…` for the learner's diagnostics,
@@ -74,7 +76,9 @@ pub fn metrics_tag(column: &str) -> Option<String> {
         | "dropped_bad"
         | "learner_samples_per_s" => "ppo",
         c if c.starts_with("xi_") || c.starts_with("delta_xi") || c.starts_with("selected_") => "perturber",
-        "lambda" | "buffer_size" | "p_buffer" | "perturber_updates" | "infeasible_fraction" => "perturber",
+        "lambda" | "buffer_size" | "p_buffer" | "perturber_updates" | "infeasible_fraction" | "schedule_progress" => {
+            "perturber"
+        }
         c if c.starts_with("collision_") && c != "collision_rate" => "collision",
         _ => "train",
     };
@@ -113,6 +117,12 @@ pub struct MetricsRow {
     pub collision_vehicle: f64,
     pub collision_vru: f64,
     pub collision_rear_ended: f64,
+    /// The goal rate over the version's unperturbed episodes (scenes of D as drawn; `None`
+    /// when there were none).
+    pub goal_rate_original: Option<f64>,
+    /// Where the λ and p_B schedules stand, in [0, 1] (env steps over the budget, or the
+    /// schedule gate's clock; coordinator/src/gate.rs).
+    pub schedule_progress: f64,
     /// The PPO update that trained on this version's samples (`None` before the first, or
     /// when the learner is frozen).
     pub ppo: Option<tpsp_proto::v1::PpoStats>,
@@ -141,7 +151,7 @@ impl MetricsRow {
         // Rates over zero episodes are unknown, not zero: leave them empty.
         let rate = |v: f64| if self.episodes == 0 { String::new() } else { format!("{v:.6}") };
         format!(
-            "{},{},{:.4},{:.1},{},{},{},{},{},{},{},{},{},{:.2},{},{},{},{},{},{},{}\n",
+            "{},{},{:.4},{:.1},{},{},{},{},{},{},{},{},{},{:.2},{},{},{},{},{},{},{},{},{:.6}\n",
             self.version,
             self.env_steps,
             self.km,
@@ -162,7 +172,9 @@ impl MetricsRow {
             rate(self.collision_vehicle),
             rate(self.collision_vru),
             rate(self.collision_rear_ended),
-            self.ppo_csv()
+            self.ppo_csv(),
+            self.goal_rate_original.map_or(String::new(), |g| format!("{g:.6}")),
+            self.schedule_progress
         )
     }
 
@@ -230,6 +242,8 @@ pub struct ResumePoint {
     /// Episodes over every row.
     pub episodes: u64,
     pub elapsed_s: f64,
+    /// The last row's `schedule_progress` (`None` in a run from before that column).
+    pub schedule_progress: Option<f64>,
 }
 
 impl RunDir {
@@ -312,6 +326,7 @@ impl RunDir {
             km: get(last, "km").unwrap_or(0.0),
             episodes: rows.iter().filter_map(|r| get(r, "episodes")).sum::<f64>() as u64,
             elapsed_s: get(last, "elapsed_s").unwrap_or(0.0),
+            schedule_progress: get(last, "schedule_progress"),
         })
     }
 

@@ -266,7 +266,12 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         let mut c = self.core();
         let accepted = c.push_buffer(entries, r.stats);
         let buffer_size = c.buffer.as_ref().map_or(0, |b| b.len() as u64);
-        Ok(Response::new(v1::PushBufferReply { accepted, buffer_size, env_steps: c.env_steps }))
+        Ok(Response::new(v1::PushBufferReply {
+            accepted,
+            buffer_size,
+            env_steps: c.env_steps,
+            schedule_progress: Some(c.schedule_progress() as f64),
+        }))
     }
 
     async fn get_stats(&self, _req: Request<v1::GetStatsRequest>) -> Result<Response<v1::Stats>, Status> {

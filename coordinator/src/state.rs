@@ -65,6 +65,9 @@ pub struct EpisodeAgg {
     pub at_fault: u64,
     pub vru: u64,
     pub rear_ended: u64,
+    /// Episodes that ran unperturbed (scenes of D as drawn), and how many reached their goal.
+    pub original: u64,
+    pub original_goal: u64,
 }
 
 impl EpisodeAgg {
@@ -81,6 +84,8 @@ impl EpisodeAgg {
         self.at_fault += e.at_fault as u64;
         self.vru += e.collided_vru as u64;
         self.rear_ended += e.rear_ended as u64;
+        self.original += !e.perturbed as u64;
+        self.original_goal += (!e.perturbed && e.goal) as u64;
     }
     fn mean(&self, v: f64) -> f64 {
         if self.episodes == 0 { 0.0 } else { v / self.episodes as f64 }
@@ -216,6 +221,9 @@ pub struct Core {
     /// The rows with episodes since this coordinator started, thinned to at most
     /// [`HISTORY_POINTS`] (the status page's curves; `metrics.csv` keeps every row).
     pub history: History,
+    /// The clock of the λ and p_B schedules when `buffer.gate_goal_rate` is set
+    /// ([`crate::gate`]); without it they follow env steps.
+    pub gate: Option<crate::gate::ScheduleGate>,
 }
 
 /// The most points [`History`] keeps.
@@ -254,6 +262,7 @@ impl History {
 impl Core {
     pub fn new(cfg: RunConfig, run_id: String, source: Arc<SceneSource>, rundir: Option<RunDir>) -> Core {
         let seed = cfg.run.seed;
+        let (cfg_gate, budget) = (cfg.buffer.clone(), cfg.run.env_steps);
         Core {
             cfg,
             run_id,
@@ -283,6 +292,8 @@ impl Core {
             drawn_from_buffer: 0,
             drawn_from_data: 0,
             history: History::default(),
+            gate: (cfg_gate.gate_goal_rate > 0.0)
+                .then(|| crate::gate::ScheduleGate::new(cfg_gate.gate_goal_rate, cfg_gate.gate_window, budget)),
         }
     }
 
@@ -295,6 +306,10 @@ impl Core {
         self.km = p.km;
         self.episodes_total = p.episodes;
         self.resumed_version = p.version;
+        if let Some(g) = &mut self.gate {
+            // A run from before the gate's column follows its env steps.
+            g.resume(p.schedule_progress.unwrap_or(self.cfg.progress(p.env_steps) as f64));
+        }
         let elapsed = std::time::Duration::from_secs_f64(p.elapsed_s.max(0.0));
         self.started = Instant::now().checked_sub(elapsed).unwrap_or(self.started);
     }
@@ -320,7 +335,16 @@ impl Core {
 
     /// p_B now.
     pub fn p_buffer(&self) -> f32 {
-        self.cfg.p_buffer(self.env_steps)
+        self.cfg.p_buffer_at(self.schedule_progress())
+    }
+
+    /// Where the λ and p_B schedules stand, in [0, 1]: the gate's clock, or env steps over the
+    /// budget without one.
+    pub fn schedule_progress(&self) -> f32 {
+        match &self.gate {
+            Some(g) => g.progress(),
+            None => self.cfg.progress(self.env_steps),
+        }
     }
 
     /// Offer candidates to B; returns how many were stored. Invalid candidates are refused
@@ -495,6 +519,8 @@ impl Core {
             collision_vehicle: a.mean((a.collided - a.vru) as f64),
             collision_vru: a.mean(a.vru as f64),
             collision_rear_ended: a.mean(a.rear_ended as f64),
+            goal_rate_original: (a.original > 0).then(|| a.original_goal as f64 / a.original as f64),
+            schedule_progress: self.schedule_progress() as f64,
             ppo,
         };
         self.pagg = PerturberAgg::default();
@@ -630,6 +656,9 @@ impl Core {
         }
         self.episodes_total += episodes.len() as u64;
         self.env_steps += env_steps;
+        if let Some(g) = &mut self.gate {
+            g.observe(episodes.iter().filter(|e| !e.perturbed).map(|e| e.goal), env_steps);
+        }
     }
 
     /// Has the run reached its step budget?
@@ -804,7 +833,59 @@ mod tests {
             at_fault: false,
             collided_vru: false,
             rear_ended: false,
+            perturbed: false,
         }
+    }
+
+    /// With `buffer.gate_goal_rate`, p_B follows the gate's clock: it rises while the
+    /// unperturbed episodes reach their goals, stands still on perturbed ones alone (the
+    /// window is empty), and falls back when they stop; the rows say where it stood.
+    #[test]
+    fn the_schedule_gate_drives_p_b() {
+        let mut cfg = RunConfig::default();
+        cfg.run.env_steps = 10_000;
+        cfg.run.scenes = "gen:*@0..50".into();
+        cfg.perturber.enabled = true;
+        cfg.buffer.gate_goal_rate = 0.8;
+        cfg.buffer.gate_window = 50;
+        let source = Arc::new(SceneSource::parse(&cfg.run.scenes).unwrap());
+        let mut c = Core::new(cfg, "t".into(), source, None);
+        let snap = |version: u64| Snapshot { version, env_steps: 0, bytes: Arc::new(vec![1]), ppo: None };
+        c.publish(snap(1)).unwrap();
+        let ep = |goal: bool, perturbed: bool| tpsp_proto::convert::EpisodeReport {
+            goal,
+            perturbed,
+            ..episode(10, 0.0, 0.0)
+        };
+        let perturbed: Vec<_> = (0..50).map(|_| ep(false, true)).collect();
+        c.report(&perturbed, 2_000);
+        assert_eq!((c.env_steps, c.p_buffer()), (2_000, 0.0), "no unperturbed episode yet: the clock stands");
+        let reached: Vec<_> = (0..50).map(|_| ep(true, false)).collect();
+        c.report(&reached, 2_000);
+        // Clock 2,000 of 10,000: p_B = 0.5 × 0.2.
+        assert!((c.p_buffer() - 0.1).abs() < 1e-6, "{}", c.p_buffer());
+        let missed: Vec<_> = (0..20).map(|_| ep(false, false)).collect();
+        c.report(&missed, 1_000);
+        // 30 of 50 = 0.6 < 0.8: back to 1,000.
+        assert!((c.p_buffer() - 0.05).abs() < 1e-6, "{}", c.p_buffer());
+        assert_eq!(c.env_steps, 5_000, "env steps and the budget do not move back");
+        c.publish(snap(2)).unwrap();
+        c.report(&[ep(true, false), ep(false, true)], 0);
+        c.publish(snap(3)).unwrap();
+        let row = &c.last_row;
+        assert_eq!(row.goal_rate_original, Some(1.0), "one unperturbed episode, reached");
+        assert!((row.goal_rate - 0.5).abs() < 1e-9);
+        assert!((row.schedule_progress - 0.1).abs() < 1e-6, "{}", row.schedule_progress);
+        // A resumed coordinator takes the clock from the last row, not from env steps.
+        let mut r = core(10_000);
+        r.cfg.buffer.gate_goal_rate = 0.8;
+        r.gate = Some(crate::gate::ScheduleGate::new(0.8, 50, 10_000));
+        r.resume_from(crate::rundir::ResumePoint {
+            env_steps: 9_000,
+            schedule_progress: Some(0.3),
+            ..Default::default()
+        });
+        assert!((r.schedule_progress() - 0.3).abs() < 1e-6);
     }
 
     #[test]
@@ -866,6 +947,7 @@ mod tests {
             km: 12.5,
             episodes: 900,
             elapsed_s: 30.0,
+            schedule_progress: None,
         });
         assert!(r.publish(snap(12, 0)).unwrap_err().contains("latest 40"));
         r.publish(snap(41, 0)).unwrap();

@@ -233,7 +233,11 @@ async fn run(args: Args) -> Result<()> {
                     stats: Some(taken.stats.clone()),
                 };
                 match c.push_buffer(req).await {
-                    Ok(r) => core.lock().unwrap_or_else(|p| p.into_inner()).set_run_env_steps(r.get_ref().env_steps),
+                    Ok(r) => {
+                        let mut c = core.lock().unwrap_or_else(|p| p.into_inner());
+                        c.set_run_env_steps(r.get_ref().env_steps);
+                        c.set_schedule_progress(r.get_ref().schedule_progress);
+                    }
                     Err(e) => {
                         // The window's reports count in the next push instead (after a deadline
                         // the push may have landed, so they can count twice, and B can get a

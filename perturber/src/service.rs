@@ -170,6 +170,7 @@ pub struct PerturberCore {
     policy_env_steps: u64,
     /// The run's env steps as the coordinator counts them (it answers every push).
     run_env_steps: u64,
+    schedule_progress: Option<f32>,
     rng: Rng,
     next_id: u64,
     pending: HashMap<u64, Pending>,
@@ -229,6 +230,7 @@ impl PerturberCore {
             policy_version: 0,
             policy_env_steps: 0,
             run_env_steps: 0,
+            schedule_progress: None,
             // Ids of a restarted perturber must not collide with the ones actors still hold:
             // each start takes its own range (start time in seconds, in the high 32 bits).
             next_id: (std::time::SystemTime::now()
@@ -282,10 +284,22 @@ impl PerturberCore {
         self.run_env_steps = self.run_env_steps.max(env_steps);
     }
 
-    /// λ now: it follows the run's env steps as the coordinator counts them (the same clock as
-    /// p_B), or the latest policy's, whichever is further.
+    /// Where the coordinator says the λ and p_B schedules stand (`schedule_progress` of its
+    /// latest PushBuffer reply; it can move back under the schedule gate).
+    pub fn set_schedule_progress(&mut self, progress: Option<f64>) {
+        if let Some(p) = progress.filter(|p| p.is_finite()) {
+            self.schedule_progress = Some(p.clamp(0.0, 1.0) as f32);
+        }
+    }
+
+    /// λ now: at the coordinator's schedule progress, the same clock as p_B's; before the
+    /// first reply (or from a coordinator that does not send it), at the run's env steps as the
+    /// coordinator counts them or the latest policy's, whichever is further.
     pub fn lambda(&self) -> f32 {
-        self.cfg.lambda(self.run_env_steps.max(self.policy_env_steps))
+        match self.schedule_progress {
+            Some(p) => self.cfg.lambda_at(p),
+            None => self.cfg.lambda(self.run_env_steps.max(self.policy_env_steps)),
+        }
     }
 
     /// `Perturb`: one item per scene, in order.
@@ -709,6 +723,23 @@ mod tests {
         let e = r.unwrap_err();
         assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
         e.message().to_string()
+    }
+
+    /// λ follows env steps until the coordinator sends its schedule progress, then that
+    /// progress, also when it moves back (the schedule gate); a NaN is ignored.
+    #[test]
+    fn lambda_follows_the_coordinators_schedule_progress() {
+        let mut c = core("tpsp");
+        let budget = c.cfg.run.env_steps;
+        c.set_run_env_steps(budget / 2);
+        assert!((c.lambda() - c.cfg.lambda_at(0.5)).abs() < 1e-6);
+        c.set_schedule_progress(Some(0.1));
+        assert!((c.lambda() - c.cfg.lambda_at(0.1)).abs() < 1e-6, "the gate's clock, behind env steps");
+        c.set_schedule_progress(Some(0.05));
+        assert!((c.lambda() - c.cfg.lambda_at(0.05)).abs() < 1e-6, "and back");
+        c.set_schedule_progress(Some(f64::NAN));
+        c.set_schedule_progress(None);
+        assert!((c.lambda() - c.cfg.lambda_at(0.05)).abs() < 1e-6);
     }
 
     #[test]

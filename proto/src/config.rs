@@ -260,6 +260,9 @@ impl Default for PerturberSection {
 /// The perturber modes.
 pub const PERTURBER_MODES: &[&str] = &["tpsp", "tpsp_no_pa", "random"];
 
+/// The most episodes the schedule gate's window may hold ([`BufferSection::gate_window`]).
+pub const MAX_GATE_WINDOW: u32 = 100_000;
+
 /// `[buffer]` — scene buffer B (ARCHITECTURE §7, ours).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -277,6 +280,14 @@ pub struct BufferSection {
     /// "the original and perturbed scenes" in the training set; this is that mix. Which scenes
     /// run as drawn follows from each assignment's seed, so a run seed fixes it.
     pub original_share: f32,
+    /// The schedule gate (ours; default 0: off). When > 0, the λ and p_B schedules follow a
+    /// clock of their own instead of env steps: it moves forward with env steps while the goal
+    /// rate over the last `gate_window` unperturbed training episodes is at least this, and
+    /// back at the same pace while it is below (coordinator/src/gate.rs). So the
+    /// perturbations grow only as fast as the policy keeps driving the scenes as drawn.
+    pub gate_goal_rate: f32,
+    /// Unperturbed training episodes behind the gate's goal rate (default 500).
+    pub gate_window: u32,
 }
 
 impl BufferSection {
@@ -297,7 +308,15 @@ impl BufferSection {
 
 impl Default for BufferSection {
     fn default() -> Self {
-        BufferSection { capacity: 10_000, p_start: 0.0, p_end: 0.5, top_fraction: 0.25, original_share: 0.0 }
+        BufferSection {
+            capacity: 10_000,
+            p_start: 0.0,
+            p_end: 0.5,
+            top_fraction: 0.25,
+            original_share: 0.0,
+            gate_goal_rate: 0.0,
+            gate_window: 500,
+        }
     }
 }
 
@@ -603,11 +622,15 @@ impl RunConfig {
         if b.capacity == 0 {
             e.push("buffer.capacity must be ≥ 1".into());
         }
+        if !(1..=MAX_GATE_WINDOW).contains(&b.gate_window) {
+            e.push(format!("buffer.gate_window must be in 1..={MAX_GATE_WINDOW}, got {}", b.gate_window));
+        }
         for (k, v) in [
             ("buffer.p_start", b.p_start),
             ("buffer.p_end", b.p_end),
             ("buffer.top_fraction", b.top_fraction),
             ("buffer.original_share", b.original_share),
+            ("buffer.gate_goal_rate", b.gate_goal_rate),
         ] {
             if !(0.0..=1.0).contains(&v) {
                 e.push(format!("{k} must be in [0, 1], got {v}"));
@@ -624,17 +647,27 @@ impl RunConfig {
 
     /// Perturbation scale λ after `env_steps` steps (linear from `lambda_start` to `lambda_end`).
     pub fn lambda(&self, env_steps: u64) -> f32 {
+        self.lambda_at(self.progress(env_steps))
+    }
+
+    /// λ with its schedule at `progress` ∈ [0, 1] (clamped).
+    pub fn lambda_at(&self, progress: f32) -> f32 {
         let p = &self.perturber;
-        p.lambda_start + (p.lambda_end - p.lambda_start) * self.progress(env_steps)
+        p.lambda_start + (p.lambda_end - p.lambda_start) * progress.clamp(0.0, 1.0)
     }
 
     /// Share p_B of scenes drawn from buffer B after `env_steps` steps (0 without a perturber).
     pub fn p_buffer(&self, env_steps: u64) -> f32 {
+        self.p_buffer_at(self.progress(env_steps))
+    }
+
+    /// p_B with its schedule at `progress` ∈ [0, 1] (clamped; 0 without a perturber).
+    pub fn p_buffer_at(&self, progress: f32) -> f32 {
         if !self.perturber.enabled {
             return 0.0;
         }
         let b = &self.buffer;
-        b.p_start + (b.p_end - b.p_start) * self.progress(env_steps)
+        b.p_start + (b.p_end - b.p_start) * progress.clamp(0.0, 1.0)
     }
 
     /// Is policy version `v` an update iteration of the perturber (versions 1, 1 + interval, …)?
@@ -746,5 +779,19 @@ mod tests {
         assert_eq!(c.p_buffer(1000), 0.5);
         let updates: Vec<u64> = (0..10).filter(|&v| c.is_update_iteration(v)).collect();
         assert_eq!(updates, vec![1, 5, 9]);
+        // At a progress of their own (the gated clock), the same lines.
+        assert!((c.lambda_at(0.5) - 0.6).abs() < 1e-6 && (c.p_buffer_at(0.5) - 0.25).abs() < 1e-6);
+        assert_eq!((c.lambda_at(-1.0), c.p_buffer_at(2.0)), (0.2, 0.5), "clamped to [0, 1]");
+    }
+
+    #[test]
+    fn the_schedule_gate_is_checked() {
+        let e = |kv: &[&str]| {
+            let kv: Vec<String> = kv.iter().map(|s| s.to_string()).collect();
+            RunConfig::from_layers(&[""], &kv).err().map(|e| e.to_string())
+        };
+        assert_eq!(e(&["buffer.gate_goal_rate=0.85", "buffer.gate_window=200"]), None);
+        assert!(e(&["buffer.gate_goal_rate=1.5"]).unwrap().contains("buffer.gate_goal_rate"));
+        assert!(e(&["buffer.gate_window=0"]).unwrap().contains("buffer.gate_window"));
     }
 }

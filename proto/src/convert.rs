@@ -196,6 +196,8 @@ pub struct EpisodeReport {
     pub collided_vru: bool,
     /// The ego was hit from behind or while stopped (implies `collided`).
     pub rear_ended: bool,
+    /// The episode ran under a perturbation (not a scene of D as drawn).
+    pub perturbed: bool,
 }
 
 impl TryFrom<v1::EpisodeSummary> for EpisodeReport {
@@ -253,6 +255,7 @@ impl TryFrom<v1::EpisodeSummary> for EpisodeReport {
             at_fault: ep.at_fault,
             collided_vru: ep.collided_vru,
             rear_ended: ep.rear_ended,
+            perturbed: ep.perturbed,
             scene_id: ep.scene_id,
         })
     }
@@ -277,6 +280,7 @@ impl From<EpisodeReport> for v1::EpisodeSummary {
             at_fault: ep.at_fault,
             collided_vru: ep.collided_vru,
             rear_ended: ep.rear_ended,
+            perturbed: ep.perturbed,
         }
     }
 }

@@ -20,6 +20,7 @@ fn episode() -> v1::EpisodeSummary {
         at_fault: false,
         collided_vru: false,
         rear_ended: false,
+        perturbed: true,
     }
 }
 
