@@ -319,7 +319,8 @@ pub fn summary(results: &[CellResult], order: &[String], env_steps: u64, baselin
         })
         .collect();
     nc2.sort_by(|a, b| b.1.total_cmp(&a.1));
-    if !nc2.is_empty() {
+    // One config has nothing to be ordered against.
+    if nc2.len() > 1 {
         let overlap = nc2.windows(2).any(|w| match (w[0].2, w[1].2) {
             (Some(a), Some(b)) => w[0].1 - a <= w[1].1 + b,
             _ => true,
@@ -414,6 +415,7 @@ mod tests {
         assert!(s.contains("a-s1 v300 of v900"), "{s}");
         assert!(s.contains("| a | 1 | 98.0 |"), "{s}");
         assert!(!s.contains("G_φ and buffer B"), "no Δξ in these cells, no table: {s}");
+        assert!(!s.contains("Ordering found"), "one config has nothing to be ordered against: {s}");
     }
 
     #[test]
