@@ -164,6 +164,16 @@ enum Cmd {
         #[arg(long = "set")]
         sets: Vec<String>,
     },
+    /// Write a private CA and a certificate it signs for --hosts (ca.pem, cert.pem, key.pem in
+    /// --out), for TLS: export TPSP_TLS_CA=OUT/ca.pem TPSP_TLS_CERT=OUT/cert.pem
+    /// TPSP_TLS_KEY=OUT/key.pem (and TPSP_TLS_CLIENT_AUTH=1 for mutual TLS) before `up`.
+    Certs {
+        #[arg(long)]
+        out: PathBuf,
+        /// Names and IP addresses the certificate is for (comma-separated).
+        #[arg(long, default_value = "localhost,127.0.0.1", value_delimiter = ',')]
+        hosts: Vec<String>,
+    },
     /// Show a running coordinator's stats.
     Stats {
         #[arg(long, default_value = "http://127.0.0.1:50061")]
@@ -252,6 +262,14 @@ fn run() -> Result<()> {
             experiment_run::experiment(&configs, seeds, env_steps, &out, &baseline, &sets, report_only)
         }
         Cmd::Select { run_dir, sets } => select_run::select_cmd(&run_dir, &sets),
+        Cmd::Certs { out, hosts } => {
+            let f = tpsp_coordinator::certs::write(&out, &hosts)?;
+            println!("export {}={}", tpsp_proto::tls::CA_ENV, f.ca.display());
+            println!("export {}={}", tpsp_proto::tls::CERT_ENV, f.cert.display());
+            println!("export {}={}", tpsp_proto::tls::KEY_ENV, f.key.display());
+            println!("# and for mutual TLS: export {}=1", tpsp_proto::tls::CLIENT_AUTH_ENV);
+            Ok(())
+        }
     }
 }
 
@@ -347,6 +365,23 @@ async fn up(
     // Everything that can refuse the start comes before the run directory exists, so a failed
     // start leaves nothing behind (the same command then does not say it "already holds a run").
     let (source, skipped) = open_scenes(&cfg)?;
+    // TLS from the environment (tpsp_proto::tls); the children inherit the same variables.
+    let tls = tpsp_proto::tls::TlsFiles::from_env()?;
+    let server_tls = match &tls {
+        Some(f) => f.server_config()?,
+        None => None,
+    };
+    if let Some(f) = &tls
+        && server_tls.is_some() != f.ca.is_some()
+    {
+        bail!(
+            "TLS: `coordinator up` serves and connects: set both {} and {} / {}, or neither",
+            tpsp_proto::tls::CA_ENV,
+            tpsp_proto::tls::CERT_ENV,
+            tpsp_proto::tls::KEY_ENV
+        );
+    }
+    let scheme = if server_tls.is_some() { "https" } else { "http" };
     let listen: SocketAddr = cfg.coordinator.addr.parse().context("coordinator.addr")?;
     let (listener, bound) =
         tpsp_coordinator::server::bind(listen).await.with_context(|| format!("binding {listen}"))?;
@@ -394,10 +429,11 @@ async fn up(
     let svc = CoordinatorService::new(core);
     let metrics = Arc::new(tpsp_coordinator::http::Metrics::new());
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(tpsp_coordinator::server::serve(listener, svc.clone(), metrics.clone(), async {
-        let _ = stop_rx.await;
-    }));
-    eprintln!("coordinator: run {run_id} serving on {bound}; run directory {}", root.display());
+    let server =
+        tokio::spawn(tpsp_coordinator::server::serve(listener, svc.clone(), metrics.clone(), server_tls, async {
+            let _ = stop_rx.await;
+        }));
+    eprintln!("coordinator: run {run_id} serving on {scheme}://{bound}; run directory {}", root.display());
     // Prometheus /metrics beside the gRPC port (empty coordinator.http_addr: off).
     let (http_stop_tx, http_stop_rx) = tokio::sync::oneshot::channel::<()>();
     if let Some(l) = http_listener {
@@ -420,7 +456,7 @@ async fn up(
         eprintln!("coordinator: --serve-only: waiting for workers started elsewhere");
         None
     } else {
-        let coord = format!("http://{bound}");
+        let coord = format!("{scheme}://{bound}");
         // candle's element-wise thread pool competes with ours on small machines, and glibc's
         // mmap threshold makes every fresh tensor buffer page-fault (policy/ measurements).
         let mut env: Vec<(String, String)> = [
@@ -889,7 +925,8 @@ fn run_bench(policy: &Path, cfg: &RunConfig, stage2: &Path, scenes: &str, out: &
 }
 
 async fn stats(addr: String, watch: bool, json: bool) -> Result<()> {
-    let mut client = v1::coordinator_client::CoordinatorClient::connect(addr.clone())
+    // The roles' own client: TLS and the token from the environment, as they have them.
+    let mut client = tpsp_proto::client::connect(&addr, Duration::from_secs(5))
         .await
         .with_context(|| format!("connecting to {addr}"))?;
     loop {

@@ -7,8 +7,8 @@ use crate::service::CoordinatorService;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use tokio::net::TcpListener;
-use tonic::transport::Server;
 use tonic::transport::server::TcpIncoming;
+use tonic::transport::{Server, ServerTlsConfig};
 use tpsp_proto::v1::coordinator_server::CoordinatorServer;
 
 /// Most open streams, and requests in flight, per connection.
@@ -21,11 +21,13 @@ pub async fn bind(addr: SocketAddr) -> std::io::Result<(TcpListener, SocketAddr)
     Ok((l, a))
 }
 
-/// Serve until `shutdown` resolves; every request is counted and timed into `metrics`.
+/// Serve until `shutdown` resolves; every request is counted and timed into `metrics`. With
+/// `tls`, only TLS (and, when it names a client CA, only clients with a certificate it signed).
 pub async fn serve(
     listener: TcpListener,
     svc: CoordinatorService,
     metrics: Arc<Metrics>,
+    tls: Option<ServerTlsConfig>,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> anyhow::Result<()> {
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
@@ -43,7 +45,11 @@ pub async fn serve(
     };
     let (reflection_v1, reflection_v1alpha) = (reflection("v1").build_v1()?, reflection("v1alpha").build_v1alpha()?);
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
-    Server::builder()
+    let mut builder = Server::builder();
+    if let Some(c) = tls {
+        builder = builder.tls_config(c)?;
+    }
+    builder
         // Per connection (a worker holds one): at most 64 open streams (HTTP/2's
         // SETTINGS_MAX_CONCURRENT_STREAMS; a worker uses two or three) and 64 requests in
         // flight, so one caller cannot hold the server's tasks.

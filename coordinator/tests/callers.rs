@@ -74,7 +74,7 @@ async fn lying_callers_are_refused_and_the_run_record_is_untouched() {
     let svc = CoordinatorService::new(core);
     let (listener, addr) = tpsp_coordinator::server::bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
     let metrics = Arc::new(tpsp_coordinator::http::Metrics::new());
-    tokio::spawn(tpsp_coordinator::server::serve(listener, svc.clone(), metrics, std::future::pending()));
+    tokio::spawn(tpsp_coordinator::server::serve(listener, svc.clone(), metrics, None, std::future::pending()));
     let mut c = CoordinatorClient::connect(format!("http://{addr}")).await.unwrap();
 
     // The run's own workers: a learner with two versions (so metrics.csv has a row), a

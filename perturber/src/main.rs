@@ -88,7 +88,13 @@ async fn run(args: Args) -> Result<()> {
     };
     let listener = TcpListener::bind(listen).await.with_context(|| format!("binding {listen}"))?;
     let bound = listener.local_addr()?;
-    let advertise = args.advertise.clone().unwrap_or_else(|| format!("http://{bound}"));
+    // TLS from the environment, as every role has it (tpsp_proto::tls).
+    let server_tls = match tpsp_proto::tls::TlsFiles::from_env()? {
+        Some(f) => f.server_config()?,
+        None => None,
+    };
+    let scheme = if server_tls.is_some() { "https" } else { "http" };
+    let advertise = args.advertise.clone().unwrap_or_else(|| format!("{scheme}://{bound}"));
     let join = client
         .join(v1::JoinRequest {
             role: v1::Role::Perturber as i32,
@@ -279,8 +285,12 @@ async fn run(args: Args) -> Result<()> {
         .with_service_name("grpc.reflection.v1.ServerReflection")
         .build_v1()?;
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
-    eprintln!("perturber: mode {} serving on {bound}", mode.as_str());
-    Server::builder()
+    eprintln!("perturber: mode {} serving on {scheme}://{bound}", mode.as_str());
+    let mut builder = Server::builder();
+    if let Some(c) = server_tls {
+        builder = builder.tls_config(c)?;
+    }
+    builder
         .layer(tpsp_proto::size_limit::SizeStatusLayer)
         .add_service(health_service)
         .add_service(reflection)

@@ -1,6 +1,8 @@
-//! Client helpers shared by the roles: connect with retries (TCP no-delay), attach the bearer
-//! token from `TPSP_TOKEN` to every call, and move policy snapshots in chunks.
+//! Client helpers shared by the roles: connect with retries (TCP no-delay), over TLS when the
+//! environment asks for it ([`crate::tls`]), attach the bearer token from `TPSP_TOKEN` to every
+//! call, and move policy snapshots in chunks.
 
+use crate::tls::{TlsError, TlsFiles};
 use crate::v1;
 use std::time::{Duration, Instant};
 use tonic::service::interceptor::InterceptedService;
@@ -38,15 +40,29 @@ pub type CoordinatorClient = v1::coordinator_client::CoordinatorClient<Intercept
 /// The perturber client actors use.
 pub type PerturberClient = v1::perturber_client::PerturberClient<InterceptedService<Channel, Auth>>;
 
-/// Connect to a perturber at `url` once (no retries: callers fall back and try again later).
-pub async fn connect_perturber(url: &str) -> Result<PerturberClient, ClientError> {
-    let ep = Endpoint::from_shared(url.to_string())
-        .map_err(|e| ClientError::Address(url.into(), e.to_string()))?
+/// The endpoint for `url`: TCP no-delay, a 2 s connect timeout, and TLS when `tls` has a CA
+/// (an `http://` address is then taken as `https://`).
+fn endpoint(url: &str, tls: Option<&TlsFiles>) -> Result<Endpoint, ClientError> {
+    let tls = match tls {
+        Some(f) => f.client_config()?,
+        None => None,
+    };
+    let url = if tls.is_some() { crate::tls::https(url) } else { url.to_string() };
+    let mut ep = Endpoint::from_shared(url.clone())
+        .map_err(|e| ClientError::Address(url.clone(), e.to_string()))?
         .tcp_nodelay(true)
-        .connect_timeout(Duration::from_secs(2))
-        .timeout(Duration::from_secs(30));
-    let ch =
-        ep.connect().await.map_err(|e| ClientError::Unreachable(url.into(), Duration::from_secs(2), e.to_string()))?;
+        .connect_timeout(Duration::from_secs(2));
+    if let Some(c) = tls {
+        ep = ep.tls_config(c).map_err(|e| ClientError::Tls(TlsError::Tonic(e.to_string())))?;
+    }
+    Ok(ep)
+}
+
+/// Connect to a perturber at `url` once (no retries: callers fall back and try again later),
+/// over TLS when the environment asks for it.
+pub async fn connect_perturber(url: &str) -> Result<PerturberClient, ClientError> {
+    let ep = endpoint(url, TlsFiles::from_env()?.as_ref())?.timeout(Duration::from_secs(30));
+    let ch = ep.connect().await.map_err(|e| ClientError::Unreachable(url.into(), Duration::from_secs(2), chain(&e)))?;
     Ok(v1::perturber_client::PerturberClient::with_interceptor(ch, Auth::from_env()).max_decoding_message_size(8 << 20))
 }
 
@@ -92,14 +108,35 @@ pub enum ClientError {
     Status(#[from] Status),
     #[error("policy snapshot: {0}")]
     Snapshot(String),
+    #[error(transparent)]
+    Tls(#[from] TlsError),
 }
 
-/// Connect to `url`, retrying until `timeout`.
+/// An error with its sources ("transport error: … : invalid peer certificate: UnknownIssuer"):
+/// tonic's transport error alone says only "transport error".
+pub fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut src = e.source();
+    while let Some(x) = src {
+        s.push_str(": ");
+        s.push_str(&x.to_string());
+        src = x.source();
+    }
+    s
+}
+
+/// Connect to `url`, retrying until `timeout`, over TLS when the environment asks for it.
 pub async fn connect(url: &str, timeout: Duration) -> Result<CoordinatorClient, ClientError> {
-    let ep = Endpoint::from_shared(url.to_string())
-        .map_err(|e| ClientError::Address(url.into(), e.to_string()))?
-        .tcp_nodelay(true)
-        .connect_timeout(Duration::from_secs(2));
+    connect_with(url, timeout, TlsFiles::from_env()?.as_ref()).await
+}
+
+/// [`connect`] with the TLS settings given (`None`: plain text).
+pub async fn connect_with(
+    url: &str,
+    timeout: Duration,
+    tls: Option<&TlsFiles>,
+) -> Result<CoordinatorClient, ClientError> {
+    let ep = endpoint(url, tls)?;
     let deadline = Instant::now() + timeout;
     loop {
         match ep.connect().await {
@@ -108,7 +145,7 @@ pub async fn connect(url: &str, timeout: Duration) -> Result<CoordinatorClient, 
                     .max_decoding_message_size(8 << 20));
             }
             Err(e) if Instant::now() >= deadline => {
-                return Err(ClientError::Unreachable(url.into(), timeout, e.to_string()));
+                return Err(ClientError::Unreachable(url.into(), timeout, chain(&e)));
             }
             Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
         }

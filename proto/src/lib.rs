@@ -6,6 +6,7 @@
 //! - [`shm`]: the iceoryx2 transport that moves chunk bytes from actors to the learner on one host.
 //! - [`convert`]: checked conversions from protobuf messages into domain types, whose errors become
 //!   `INVALID_ARGUMENT`.
+//! - [`tls`]: optional TLS and mutual TLS for every gRPC link, set from the environment.
 //! - [`size_limit`]: RESOURCE_EXHAUSTED (not tonic's OUT_OF_RANGE) for a request over a server's size limit.
 #![forbid(unsafe_code)]
 
@@ -18,6 +19,7 @@ pub mod shm;
 pub mod size_limit;
 pub mod telemetry;
 pub mod tensorboard;
+pub mod tls;
 
 /// The `tpsp.v1` package: messages, `coordinator_client`, `coordinator_server`.
 #[allow(missing_docs, missing_debug_implementations, clippy::all, clippy::pedantic)]
