@@ -19,10 +19,10 @@ pub struct CertFiles {
 
 /// The PEM texts of a CA certificate and of a certificate for `hosts` (names or IP addresses)
 /// it signed, with that certificate's key: `(ca, cert, key)`.
-pub fn generate(hosts: &[String], ca_name: &str) -> anyhow::Result<(String, String, String)> {
+pub fn generate(hosts: &[String]) -> anyhow::Result<(String, String, String)> {
     let mut ca_params = CertificateParams::new(Vec::<String>::new())?;
     ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    ca_params.distinguished_name.push(DnType::CommonName, ca_name);
+    ca_params.distinguished_name.push(DnType::CommonName, "tpsp private CA");
     ca_params.key_usages =
         vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign, KeyUsagePurpose::DigitalSignature];
     let ca_key = KeyPair::generate()?;
@@ -43,7 +43,7 @@ pub fn generate(hosts: &[String], ca_name: &str) -> anyhow::Result<(String, Stri
 pub fn write(dir: &Path, hosts: &[String]) -> anyhow::Result<CertFiles> {
     anyhow::ensure!(!hosts.is_empty(), "--hosts: give at least one name or address");
     std::fs::create_dir_all(dir)?;
-    let (ca, cert, key) = generate(hosts, "tpsp private CA")?;
+    let (ca, cert, key) = generate(hosts)?;
     let f = CertFiles { ca: dir.join("ca.pem"), cert: dir.join("cert.pem"), key: dir.join("key.pem") };
     std::fs::write(&f.ca, ca)?;
     std::fs::write(&f.cert, cert)?;

@@ -1,9 +1,9 @@
 //! `tpsp-coordinator`: the coordinator role. [`state`] is the synchronous core (membership,
 //! policy store, scene sampler, per-version statistics), [`service`] the `tpsp.v1.Coordinator`
 //! gRPC layer over it, [`rundir`] the run directory, [`supervisor`] the process supervisor of
-//! `coordinator up`, [`gate`] the clock of the λ and p_B schedules, [`server`] wires the service onto a TCP listener, and [`http`] serves the
-//! Prometheus metrics and the live status page ([`status`]); [`certs`] writes a private CA and
-//! a certificate for TLS.
+//! `coordinator up`, [`gate`] the clock of the λ and p_B schedules, [`server`] wires the service
+//! onto a TCP listener, and [`http`] serves the Prometheus metrics and the live status page
+//! ([`status`]); [`certs`] writes a private CA and a certificate for TLS.
 
 #![forbid(unsafe_code)]
 

@@ -262,7 +262,9 @@ impl History {
 impl Core {
     pub fn new(cfg: RunConfig, run_id: String, source: Arc<SceneSource>, rundir: Option<RunDir>) -> Core {
         let seed = cfg.run.seed;
-        let (cfg_gate, budget) = (cfg.buffer.clone(), cfg.run.env_steps);
+        let b = &cfg.buffer;
+        let gate = (b.gate_goal_rate > 0.0)
+            .then(|| crate::gate::ScheduleGate::new(b.gate_goal_rate, b.gate_window, cfg.run.env_steps));
         Core {
             cfg,
             run_id,
@@ -292,8 +294,7 @@ impl Core {
             drawn_from_buffer: 0,
             drawn_from_data: 0,
             history: History::default(),
-            gate: (cfg_gate.gate_goal_rate > 0.0)
-                .then(|| crate::gate::ScheduleGate::new(cfg_gate.gate_goal_rate, cfg_gate.gate_window, budget)),
+            gate,
         }
     }
 
@@ -878,7 +879,6 @@ mod tests {
         assert!((row.schedule_progress - 0.1).abs() < 1e-6, "{}", row.schedule_progress);
         // A resumed coordinator takes the clock from the last row, not from env steps.
         let mut r = core(10_000);
-        r.cfg.buffer.gate_goal_rate = 0.8;
         r.gate = Some(crate::gate::ScheduleGate::new(0.8, 50, 10_000));
         r.resume_from(crate::rundir::ResumePoint {
             env_steps: 9_000,

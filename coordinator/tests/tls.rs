@@ -14,17 +14,11 @@ use tpsp_proto::tls::TlsFiles;
 use tpsp_proto::v1;
 use tpsp_sim::source::SceneSource;
 
-/// A CA and a certificate it signed for localhost / 127.0.0.1, written under `dir/name`.
+/// A CA and a certificate it signed for localhost / 127.0.0.1, as `coordinator certs` writes
+/// them, under `dir/name`.
 fn pki(dir: &Path, name: &str) -> (PathBuf, PathBuf, PathBuf) {
-    let (ca, cert, key) =
-        tpsp_coordinator::certs::generate(&["localhost".into(), "127.0.0.1".into()], &format!("{name} CA")).unwrap();
-    let d = dir.join(name);
-    std::fs::create_dir_all(&d).unwrap();
-    let paths = (d.join("ca.pem"), d.join("cert.pem"), d.join("key.pem"));
-    std::fs::write(&paths.0, ca).unwrap();
-    std::fs::write(&paths.1, cert).unwrap();
-    std::fs::write(&paths.2, key).unwrap();
-    paths
+    let f = tpsp_coordinator::certs::write(&dir.join(name), &["localhost".into(), "127.0.0.1".into()]).unwrap();
+    (f.ca, f.cert, f.key)
 }
 
 async fn serve(tls: &TlsFiles) -> SocketAddr {
