@@ -19,7 +19,11 @@
 #     this smoke config, ~120 MB at the single_host preset).
 #   * /tmp/iceoryx2 (node liveness file locks, service and node descriptions): the tmpfs
 #     volume `iox2`, mounted in the learner and every actor.
-# The coordinator and the perturber talk gRPC only and need neither.
+# The coordinator and the perturber talk gRPC only and need neither, and so does `actor-remote`:
+# it shares neither the IPC namespace nor /dev/shm nor /tmp/iceoryx2, as an actor on another
+# host would not, and streams its chunks to the learner's trajectory relay
+# (tpsp.v1.TrajectoryRelay, `learner.relay_addr`, port 50063) over gRPC
+# (`actor run --transport grpc`). The learner takes chunks from both at once.
 #
 # Known behaviour at the end of a run (coordinator/src/main.rs, --serve-only; see
 # deploy/README.md): when run.env_steps is reached the coordinator closes its listener at once,
@@ -36,7 +40,8 @@ x-worker: &worker
   # SIGINT (the image's STOPSIGNAL) lets the learner write its last checkpoint.
   stop_grace_period: 30s
   networks: [tpsp]
-  depends_on: [coordinator]
+  depends_on:
+    coordinator: {condition: service_healthy}
   environment:
     RUST_LOG: "${RUST_LOG:-info}"
     # The run's bearer token, from the shell or deploy/.env (TPSP_TOKEN=…); empty: none.
@@ -70,6 +75,13 @@ services:
     ports:
       - "127.0.0.1:${TPSP_PORT:-50071}:50061"
     networks: [tpsp]
+    # gRPC health (grpc.health.v1) through the image's own binary: the image has no shell.
+    healthcheck:
+      test: ["CMD", "coordinator", "health", "--addr", "http://127.0.0.1:50061"]
+      interval: 5s
+      timeout: 5s
+      retries: 24
+      start_period: 5s
 
   learner:
     <<: *worker
@@ -84,9 +96,20 @@ services:
       - learner-0
       - --run-dir
       - /runs/${TPSP_RUN:-compose_smoke}
+      # The relay listens on learner.relay_addr (0.0.0.0:50063 in the compose config); this is
+      # the name remote actors reach it by, handed to them in their heartbeats.
+      - --relay-advertise
+      - http://learner:50063
     volumes:
       - ../runs:/runs
       - iox2:/tmp/iceoryx2
+    # gRPC health (grpc.health.v1) through the image's own binary: the image has no shell.
+    healthcheck:
+      test: ["CMD", "coordinator", "health", "--addr", "http://127.0.0.1:50063", "--service", "tpsp.v1.TrajectoryRelay"]
+      interval: 5s
+      timeout: 5s
+      retries: 24
+      start_period: 5s
 
   perturber:
     <<: *worker
@@ -105,11 +128,20 @@ services:
       - /runs/${TPSP_RUN:-compose_smoke}
     volumes:
       - ../runs:/runs
+    # gRPC health (grpc.health.v1) through the image's own binary: the image has no shell.
+    healthcheck:
+      test: ["CMD", "coordinator", "health", "--addr", "http://127.0.0.1:50062"]
+      interval: 5s
+      timeout: 5s
+      retries: 24
+      start_period: 5s
 
   actor-0:
     <<: *worker
     ipc: "service:learner"
-    depends_on: [coordinator, learner]
+    depends_on:
+      coordinator: {condition: service_healthy}
+      learner: {condition: service_started}
     command: [actor, run, --coordinator, "http://coordinator:50061", --name, actor-0, --id, "0"]
     volumes:
       - iox2:/tmp/iceoryx2
@@ -117,10 +149,20 @@ services:
   actor-1:
     <<: *worker
     ipc: "service:learner"
-    depends_on: [coordinator, learner]
+    depends_on:
+      coordinator: {condition: service_healthy}
+      learner: {condition: service_started}
     command: [actor, run, --coordinator, "http://coordinator:50061", --name, actor-1, --id, "1"]
     volumes:
       - iox2:/tmp/iceoryx2
+
+  # A remote actor: no shared memory with the learner; its chunks go through the relay.
+  actor-remote:
+    <<: *worker
+    depends_on:
+      coordinator: {condition: service_healthy}
+      learner: {condition: service_healthy}
+    command: [actor, run, --coordinator, "http://coordinator:50061", --name, actor-remote, --id, "2", --transport, grpc]
 
 networks:
   tpsp: {}

@@ -7,7 +7,8 @@ use std::path::PathBuf;
 use protox::prost::Message as _;
 
 const PROTO_ROOT: &str = "proto";
-const PROTO_FILES: &[&str] = &["proto/tpsp/v1/coordinator.proto", "proto/tpsp/v1/perturber.proto"];
+const PROTO_FILES: &[&str] =
+    &["proto/tpsp/v1/coordinator.proto", "proto/tpsp/v1/perturber.proto", "proto/tpsp/v1/relay.proto"];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("cargo:rerun-if-changed={PROTO_ROOT}");
@@ -19,6 +20,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // prost-build's `compile_fds` does not write `file_descriptor_set_path` itself (it only reads it back when
     // protoc ran), so the descriptor set for reflection is encoded here.
     std::fs::write(out_dir.join("tpsp_descriptor.bin"), fds.encode_to_vec())?;
-    tonic_prost_build::configure().build_server(true).build_client(true).compile_fds(fds)?;
+    // A relayed chunk is `bytes::Bytes`: the actor hands over its (8-byte aligned) buffer without
+    // a copy, and the learner reads it where the decoder put it when that is aligned.
+    tonic_prost_build::configure()
+        .build_server(true)
+        .build_client(true)
+        .bytes(".tpsp.v1.TrajectoryChunk")
+        .compile_fds(fds)?;
     Ok(())
 }

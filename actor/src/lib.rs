@@ -8,3 +8,4 @@ pub mod collect;
 pub mod eval;
 pub mod perturb;
 pub mod render;
+pub mod transport_bench;

@@ -132,6 +132,19 @@ enum Cmd {
         #[command(flatten)]
         sim: BenchSim,
     },
+    /// Chunk throughput over iceoryx2 shared memory and over the trajectory relay on loopback,
+    /// in one run (GB/s, env steps/s, and relay / shm as a ratio; medians over repeats).
+    BenchTransport {
+        /// A run config whose actor.num_envs, actor.chunk_steps and sim.obs size the chunks
+        /// (default: the built-in defaults, the single_host chunk).
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
+        /// Chunks per repeat and transport.
+        #[arg(long, default_value_t = 400)]
+        chunks: u64,
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+    },
     /// Fault injection (tests/faults.py): publish corrupted chunks to a running learner over
     /// iceoryx2, as a rogue or broken local process could. The learner must refuse each one,
     /// count it in metrics.csv's dropped_bad, and go on.
@@ -184,6 +197,10 @@ struct Args {
     /// Actor index (for the chunk header and the random streams).
     #[arg(long, default_value_t = 0)]
     id: u32,
+    /// How this actor's chunks reach the learner: shm | grpc | auto (default: the run's
+    /// `actor.transport`).
+    #[arg(long)]
+    transport: Option<String>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -225,11 +242,49 @@ fn main() -> std::process::ExitCode {
             stage2_search(&policy, &scenes, cfg, &out, &sim)
         }
         Cmd::Render { policy, scene, z, note, out, sim } => render(&policy, &scene, &z, note.as_deref(), &out, &sim),
+        Cmd::BenchTransport { config, chunks, repeats } => bench_transport(config.as_deref(), chunks, repeats),
         Cmd::InjectChunk { run_id, kind, config, obs_dim, count, actor_id } => {
             inject_chunk(&run_id, &kind, config.as_deref(), obs_dim, count, actor_id)
         }
     };
     exit(result)
+}
+
+/// `actor bench-transport`: see [`tpsp_actor::transport_bench`].
+fn bench_transport(config: Option<&std::path::Path>, chunks: u64, repeats: usize) -> Result<()> {
+    let cfg = match config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            RunConfig::from_layers(&[&text], &[])?
+        }
+        None => RunConfig::default(),
+    };
+    let layout = ChunkLayout::new(cfg.actor.num_envs as usize, cfg.actor.chunk_steps as usize, cfg.sim.obs.dim())?;
+    let s = tpsp_actor::transport_bench::Settings { layout, chunks, repeats };
+    let mb = layout.total_bytes() as f64 / 1e6;
+    println!(
+        "bench-transport: {chunks} chunks of {} envs × {} steps × {} obs ({mb:.2} MB) per repeat and transport, {repeats} repeats; {}",
+        layout.num_envs(),
+        layout.num_steps(),
+        layout.obs_dim(),
+        tpsp_sim::bench::machine()
+    );
+    let (shm, relay) = tpsp_actor::transport_bench::run(&s, |what, r, secs| {
+        let gbs = chunks as f64 * layout.total_bytes() as f64 / secs / 1e9;
+        println!("  repeat {}: {what:<5} {gbs:6.2} GB/s ({secs:.3} s)", r + 1);
+    })?;
+    let line = |what: &str, f: &tpsp_actor::transport_bench::Figures| {
+        println!(
+            "{what:<5} {:6.2} GB/s  {:>12.0} env steps/s  (median of {repeats})",
+            f.gb_per_s(&s),
+            f.env_steps_per_s(&s)
+        );
+    };
+    line("shm", &shm);
+    line("relay", &relay);
+    println!("relay: {} of {} chunks arrived unaligned and were copied", relay.realigned, chunks * repeats as u64);
+    println!("relay / shm: {:.2}", relay.gb_per_s(&s) / shm.gb_per_s(&s));
+    Ok(())
 }
 
 /// `actor inject-chunk`: publish `count` corrupted chunks of `kind` on the run's iceoryx2
@@ -446,6 +501,76 @@ fn episode_summary(f: &FinishedEpisode, tag: &EpisodeTag, version: u64) -> v1::E
     }
 }
 
+/// Where this actor's chunks go: iceoryx2 shared memory, or the learner's trajectory relay.
+enum Sink {
+    Shm(Box<ChunkPublisher>),
+    Relay(tpsp_proto::relay::RelaySender),
+}
+
+/// A chunk buffer from its sink: an iceoryx2 sample, or an aligned buffer for the relay.
+enum Loan {
+    Shm(tpsp_proto::shm::LoanedChunk),
+    Relay(tpsp_proto::chunk::AlignedBuf),
+}
+
+impl Loan {
+    fn bytes_mut(&mut self) -> &mut [u8] {
+        match self {
+            Loan::Shm(l) => l.bytes_mut(),
+            Loan::Relay(b) => b.as_bytes_mut(),
+        }
+    }
+}
+
+impl Sink {
+    fn loan(&self, len: usize) -> Result<Loan> {
+        Ok(match self {
+            Sink::Shm(p) => Loan::Shm(p.loan(len)?),
+            Sink::Relay(_) => Loan::Relay(tpsp_proto::chunk::AlignedBuf::zeroed(len)),
+        })
+    }
+}
+
+/// How long `auto` waits for the learner to subscribe over shared memory before it takes the
+/// relay.
+const AUTO_SHM_WAIT: Duration = Duration::from_secs(5);
+
+/// The sink for `transport`: `shm`, `grpc`, or `auto` (shared memory when the learner answers
+/// the handshake within [`AUTO_SHM_WAIT`], the relay otherwise).
+fn open_sink(
+    transport: &str,
+    run_id: &str,
+    actor_id: u32,
+    chunk: &ChunkLayout,
+    rt: &tokio::runtime::Runtime,
+    relay_addr: tokio::sync::watch::Receiver<String>,
+    member: Arc<AtomicU64>,
+) -> Result<Sink> {
+    let relay = |relay_addr| -> Result<Sink> {
+        let tls = tpsp_proto::tls::TlsFiles::from_env()?;
+        let max = tpsp_proto::relay::max_message(chunk);
+        tracing::info!("chunks go to the learner's trajectory relay");
+        Ok(Sink::Relay(tpsp_proto::relay::RelaySender::start(rt.handle(), relay_addr, member.clone(), tls, max)))
+    };
+    match transport {
+        "grpc" => relay(relay_addr),
+        "shm" => Ok(Sink::Shm(Box::new(ChunkPublisher::open(run_id, actor_id, chunk.total_bytes())?))),
+        _ => {
+            let shm = ChunkPublisher::open(run_id, actor_id, chunk.total_bytes());
+            match shm.map(|mut p| p.wait_ready(AUTO_SHM_WAIT).map(|()| p)) {
+                Ok(Ok(p)) => {
+                    tracing::info!("transport auto: the learner subscribed over shared memory");
+                    Ok(Sink::Shm(Box::new(p)))
+                }
+                Ok(Err(e)) | Err(e) => {
+                    tracing::info!("transport auto: no shared-memory learner ({e}); taking the relay");
+                    relay(relay_addr)
+                }
+            }
+        }
+    }
+}
+
 /// After a failed delivery, how long to wait for word that the run is stopping (the learner may
 /// have stopped first) before treating it as an error.
 const STOP_NOTICE_WAIT: Duration = Duration::from_secs(5);
@@ -467,6 +592,12 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         .into_inner();
     let cfg = RunConfig::from_layers(&[&join.config_toml], &[]).context("the coordinator's config")?;
     let a = cfg.actor.clone();
+    let transport = args.transport.clone().unwrap_or_else(|| a.transport.clone());
+    anyhow::ensure!(
+        tpsp_proto::config::TRANSPORTS.contains(&transport.as_str()),
+        "--transport must be one of {}, got {transport:?}",
+        tpsp_proto::config::TRANSPORTS.join(" | ")
+    );
     let (num_envs, num_steps) = (a.num_envs as usize, a.chunk_steps as usize);
     let layout = cfg.sim.obs;
     let device = Device::Cpu;
@@ -495,13 +626,15 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     // The policy version the sim loop collects with, and the perturber's address (from heartbeats).
     let cur_version = Arc::new(AtomicU64::new(version));
     let perturber_addr = Arc::new(std::sync::Mutex::new(String::new()));
+    // The learner's trajectory relay, from heartbeats (empty: none, or not up).
+    let (relay_addr_tx, relay_addr) = tokio::sync::watch::channel(String::new());
     let use_perturber = cfg.perturber.enabled;
-    let buffer_cfg = cfg.buffer.clone();
     let source = Arc::new(SceneSource::parse(&cfg.run.scenes).context("run.scenes")?);
+    // The id changes when a lapsed lease joins again (below).
+    let member = Arc::new(AtomicU64::new(join.worker_id));
     {
         let (stop, client, lease) = (stop.clone(), client.clone(), join.lease_ms);
-        // The id changes when a lapsed lease joins again (below).
-        let member = Arc::new(AtomicU64::new(join.worker_id));
+        let member = member.clone();
         let worker_id = join.worker_id;
         let rejoin = v1::JoinRequest { role: v1::Role::Actor as i32, name: args.name.clone(), ..Default::default() };
         let source = source.clone();
@@ -523,6 +656,13 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                                 stop_hb.store(true, Ordering::SeqCst);
                             }
                             *addr_hb.lock().unwrap_or_else(|p| p.into_inner()) = r.perturber_addr;
+                            relay_addr_tx.send_if_modified(|a| {
+                                let changed = *a != r.learner_relay_addr;
+                                if changed {
+                                    a.clone_from(&r.learner_relay_addr);
+                                }
+                                changed
+                            });
                         }
                     }
                 });
@@ -571,10 +711,9 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                         }
                     };
                     // One Perturb call per batch for the scenes to perturb; without a perturber
-                    // (or while it is down) the scenes run as drawn, and so does the
-                    // `buffer.original_share` of the scenes from D.
-                    let as_drawn: Vec<bool> =
-                        scenes.iter().map(|s| s.base.is_none() && buffer_cfg.runs_as_drawn(s.seed)).collect();
+                    // (or while it is down) the scenes run as drawn, and so do the scenes from D
+                    // that the coordinator's mix marks `as_drawn`.
+                    let as_drawn: Vec<bool> = scenes.iter().map(|s| s.base.is_none() && s.as_drawn).collect();
                     let to_perturb: Vec<v1::SceneAssignment> =
                         scenes.iter().zip(&as_drawn).filter(|(_, d)| !**d).map(|(s, _)| s.clone()).collect();
                     let items = if use_perturber && !to_perturb.is_empty() {
@@ -645,10 +784,10 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     venv.track_metrics();
     venv.set_threat_config(cfg.perturber.threat);
     let chunk = ChunkLayout::new(num_envs, num_steps, layout.dim())?;
-    let mut publisher = ChunkPublisher::open(&join.run_id, args.id, chunk.total_bytes())?;
+    let mut sink = open_sink(&transport, &join.run_id, args.id, &chunk, &rt, relay_addr, member.clone())?;
     let mut finished = Vec::new();
     let (mut seq, t_start) = (0u64, Instant::now());
-    while !stop.load(Ordering::SeqCst) && !publisher.termination_requested() {
+    while !stop.load(Ordering::SeqCst) && !tpsp_proto::shm::termination_requested() {
         while let Ok(Control::Policy(v, bytes)) = ctl_rx.try_recv() {
             match policy.load_weights_from(&bytes) {
                 Ok(_) => {
@@ -659,7 +798,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             }
         }
         let wait = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.loan").entered();
-        let mut loan = publisher.loan(chunk.total_bytes())?;
+        let mut loan = sink.loan(chunk.total_bytes())?;
         drop(wait);
         let meta = ChunkMeta { run_id_hash: join.run_id_hash, actor_id: args.id, policy_version: version, seq_no: seq };
         let mut w = ChunkWriter::new(loan.bytes_mut(), chunk, &meta)?;
@@ -680,26 +819,39 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         w.finish();
         {
             let _publish = tracing::info_span!(target: telemetry::PHASE_TARGET, "actor.publish").entered();
-            if let Err(e) = publisher.publish(loan) {
-                // At the end of a run the learner may stop before we hear of it (the next
-                // heartbeat or our SIGTERM): not an error once we are told to stop too.
-                let told = |p: &ChunkPublisher| stop.load(Ordering::SeqCst) || p.termination_requested();
-                let deadline = Instant::now() + STOP_NOTICE_WAIT;
-                while !told(&publisher) && Instant::now() < deadline {
-                    std::thread::sleep(Duration::from_millis(50));
+            match (&mut sink, loan) {
+                (Sink::Shm(publisher), Loan::Shm(loan)) => {
+                    if let Err(e) = publisher.publish(loan) {
+                        // At the end of a run the learner may stop before we hear of it (the
+                        // next heartbeat or our SIGTERM): not an error once we are told to stop.
+                        let told = || stop.load(Ordering::SeqCst) || tpsp_proto::shm::termination_requested();
+                        let deadline = Instant::now() + STOP_NOTICE_WAIT;
+                        while !told() && Instant::now() < deadline {
+                            std::thread::sleep(Duration::from_millis(50));
+                        }
+                        if told() {
+                            tracing::info!("last chunk not delivered while stopping: {e}");
+                            break;
+                        }
+                        // The learner went away mid-run (it died, and its supervisor restarts
+                        // it): the chunk is lost, and the next one waits up to the handshake's
+                        // timeout for the learner to subscribe again. Before, the actor exited
+                        // here, so one learner restart (about 9 s) also restarted every actor.
+                        if !matches!(e, tpsp_proto::shm::ShmError::NotDelivered { .. }) {
+                            return Err(e.into());
+                        }
+                        tracing::warn!("{e}: the learner is not subscribed (restarting?); the chunk is dropped");
+                    }
                 }
-                if told(&publisher) {
-                    tracing::info!("last chunk not delivered while stopping: {e}");
-                    break;
+                // Waits while the relay's queue is full: the learner's pace.
+                (Sink::Relay(sender), Loan::Relay(buf)) => {
+                    let told = || stop.load(Ordering::SeqCst) || tpsp_proto::shm::termination_requested();
+                    if !sender.send_blocking(buf.into(), told)? {
+                        tracing::info!("last chunk not sent to the relay while stopping");
+                        break;
+                    }
                 }
-                // The learner went away mid-run (it died, and its supervisor restarts it): the
-                // chunk is lost, and the next one waits up to the handshake's timeout for the
-                // learner to subscribe again. Before, the actor exited here, so one learner
-                // restart (about 9 s) also restarted every actor.
-                if !matches!(e, tpsp_proto::shm::ShmError::NotDelivered { .. }) {
-                    return Err(e.into());
-                }
-                tracing::warn!("{e}: the learner is not subscribed (restarting?); the chunk is dropped");
+                _ => unreachable!("a loan comes from its own sink"),
             }
         }
         seq += 1;

@@ -174,6 +174,15 @@ enum Cmd {
         #[arg(long, default_value = "localhost,127.0.0.1", value_delimiter = ',')]
         hosts: Vec<String>,
     },
+    /// Ask a server's gRPC health service (grpc.health.v1) whether it serves: exit 0 when it
+    /// answers SERVING, 2 otherwise (for container healthchecks: the image has no shell).
+    Health {
+        #[arg(long, default_value = "http://127.0.0.1:50061")]
+        addr: String,
+        /// The service to ask about (default: the server as a whole).
+        #[arg(long, default_value = "")]
+        service: String,
+    },
     /// Show a running coordinator's stats.
     Stats {
         #[arg(long, default_value = "http://127.0.0.1:50061")]
@@ -209,6 +218,7 @@ fn run() -> Result<()> {
             rt.block_on(up(config, sets, env_steps, run_dir, resume, serve_only, addr, no_eval))
         }
         Cmd::Stats { addr, watch, json } => rt.block_on(stats(addr, watch, json)),
+        Cmd::Health { addr, service } => rt.block_on(health(&addr, &service)),
         Cmd::Eval { policy, scenes, episodes, out, sample, traffic, offroad_ends_episode, all_egos } => {
             let out = out.unwrap_or_else(|| {
                 policy.with_file_name(format!(
@@ -644,11 +654,30 @@ async fn up(
     }
     // Graceful stop: heartbeats now answer stop = true; give the learner time to checkpoint.
     svc.core().stopping = true;
+    let stop_at = Instant::now();
     if let Some(s) = sup.as_mut()
         && !s.wait_all(Duration::from_secs(30))
     {
         eprintln!("coordinator: some workers did not stop within 30 s; terminating them");
         s.shutdown(Duration::from_secs(5));
+    }
+    if sup.is_some() {
+        // Members that are not this process's children (an actor started on another host,
+        // streaming through the learner's relay) hear `stop` in their next heartbeat: wait
+        // until each has, or its lease has lapsed, before the listener closes.
+        let lease = Duration::from_millis(svc.core().cfg.coordinator.lease_ms as u64);
+        let deadline = Instant::now() + lease + Duration::from_secs(1);
+        while Instant::now() < deadline {
+            let untold = {
+                let mut c = svc.core();
+                c.expire();
+                c.members.values().filter(|m| m.last_seen < stop_at).count()
+            };
+            if untold == 0 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        }
     }
     let st = {
         let mut c = svc.core();
@@ -921,6 +950,26 @@ fn run_bench(policy: &Path, cfg: &RunConfig, stage2: &Path, scenes: &str, out: &
     if !status.success() {
         bail!("actor bench failed ({status})");
     }
+    Ok(())
+}
+
+/// `coordinator health`: one grpc.health.v1 Check.
+async fn health(addr: &str, service: &str) -> Result<()> {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let ch = tpsp_proto::client::connect_channel(addr, Duration::from_secs(5)).await?;
+    let mut client = tonic_health::pb::health_client::HealthClient::new(ch);
+    let r = client
+        .check(tonic_health::pb::HealthCheckRequest { service: service.to_string() })
+        .await
+        .with_context(|| format!("health check of {addr}"))?
+        .into_inner();
+    let status = ServingStatus::try_from(r.status).unwrap_or(ServingStatus::Unknown);
+    println!(
+        "{addr}{}: {}",
+        if service.is_empty() { String::new() } else { format!(" {service}") },
+        status.as_str_name()
+    );
+    anyhow::ensure!(status == ServingStatus::Serving, "{addr} is not serving ({})", status.as_str_name());
     Ok(())
 }
 

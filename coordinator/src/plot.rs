@@ -28,6 +28,7 @@ pub const PLOTTED: &[&str] = &[
     "buffer_size",
     "p_buffer",
     "schedule_progress",
+    "perturbed_share",
     "entropy",
     "value_loss",
     "approx_kl",

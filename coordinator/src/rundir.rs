@@ -55,6 +55,7 @@ pub const METRICS_COLUMNS: &[&str] = &[
     "learner_samples_per_s",
     "goal_rate_original",
     "schedule_progress",
+    "perturbed_share",
 ];
 
 /// The TensorBoard tag of a `metrics.csv` column: `ppo/…` for the learner's diagnostics,
@@ -76,9 +77,13 @@ pub fn metrics_tag(column: &str) -> Option<String> {
         | "dropped_bad"
         | "learner_samples_per_s" => "ppo",
         c if c.starts_with("xi_") || c.starts_with("delta_xi") || c.starts_with("selected_") => "perturber",
-        "lambda" | "buffer_size" | "p_buffer" | "perturber_updates" | "infeasible_fraction" | "schedule_progress" => {
-            "perturber"
-        }
+        "lambda"
+        | "buffer_size"
+        | "p_buffer"
+        | "perturber_updates"
+        | "infeasible_fraction"
+        | "schedule_progress"
+        | "perturbed_share" => "perturber",
         c if c.starts_with("collision_") && c != "collision_rate" => "collision",
         _ => "train",
     };
@@ -123,6 +128,9 @@ pub struct MetricsRow {
     /// Where the λ and p_B schedules stand, in [0, 1] (env steps over the budget, or the
     /// schedule gate's clock; coordinator/src/gate.rs).
     pub schedule_progress: f64,
+    /// The share of the version's training episodes that ran perturbed (by G_φ now, or from
+    /// B); 1 − the share behind `goal_rate_original`.
+    pub perturbed_share: f64,
     /// The PPO update that trained on this version's samples (`None` before the first, or
     /// when the learner is frozen).
     pub ppo: Option<tpsp_proto::v1::PpoStats>,
@@ -151,7 +159,7 @@ impl MetricsRow {
         // Rates over zero episodes are unknown, not zero: leave them empty.
         let rate = |v: f64| if self.episodes == 0 { String::new() } else { format!("{v:.6}") };
         format!(
-            "{},{},{:.4},{:.1},{},{},{},{},{},{},{},{},{},{:.2},{},{},{},{},{},{},{},{},{:.6}\n",
+            "{},{},{:.4},{:.1},{},{},{},{},{},{},{},{},{},{:.2},{},{},{},{},{},{},{},{},{:.6},{}\n",
             self.version,
             self.env_steps,
             self.km,
@@ -174,7 +182,8 @@ impl MetricsRow {
             rate(self.collision_rear_ended),
             self.ppo_csv(),
             self.goal_rate_original.map_or(String::new(), |g| format!("{g:.6}")),
-            self.schedule_progress
+            self.schedule_progress,
+            rate(self.perturbed_share)
         )
     }
 

@@ -100,6 +100,7 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
             stop: c.stopping,
             latest_policy_version: c.latest_version(),
             perturber_addr: c.perturber_addr.clone().unwrap_or_default(),
+            learner_relay_addr: c.learner_relay_addr.clone().unwrap_or_default(),
         }))
     }
 

@@ -213,6 +213,9 @@ pub struct Core {
     buffer_log: Option<BufferLog>,
     /// The live perturber's address and its latest stats.
     pub perturber_addr: Option<String>,
+    /// The address the live learner serves its trajectory relay on (its Join's
+    /// `advertise_addr`; `None` when it serves none).
+    pub learner_relay_addr: Option<String>,
     pub perturber_stats: Option<v1::PerturberStats>,
     pagg: PerturberAgg,
     /// Scenes drawn from B / from D.
@@ -288,6 +291,7 @@ impl Core {
             buffer: None,
             buffer_log: None,
             perturber_addr: None,
+            learner_relay_addr: None,
             perturber_stats: None,
             join_limiter: crate::limits::JoinLimiter::default(),
             pagg: PerturberAgg::default(),
@@ -410,14 +414,18 @@ impl Core {
         Ok(id)
     }
 
-    /// The live perturber's address, from its member entry (so it goes when that entry does).
+    /// The live perturber's and learner's addresses, from their member entries (so each goes
+    /// when its entry does).
     fn refresh_perturber_addr(&mut self) {
-        self.perturber_addr = self
-            .members
-            .values()
-            .filter(|m| m.role == v1::Role::Perturber && m.addr.is_some())
-            .max_by_key(|m| m.joined)
-            .and_then(|m| m.addr.clone());
+        let addr_of = |role: v1::Role| {
+            self.members
+                .values()
+                .filter(|m| m.role == role && m.addr.is_some())
+                .max_by_key(|m| m.joined)
+                .and_then(|m| m.addr.clone())
+        };
+        self.perturber_addr = addr_of(v1::Role::Perturber);
+        self.learner_relay_addr = addr_of(v1::Role::Learner);
     }
 
     /// Is `id` a live member with role `want`?
@@ -522,6 +530,7 @@ impl Core {
             collision_rear_ended: a.mean(a.rear_ended as f64),
             goal_rate_original: (a.original > 0).then(|| a.original_goal as f64 / a.original as f64),
             schedule_progress: self.schedule_progress() as f64,
+            perturbed_share: a.mean((a.episodes - a.original) as f64),
             ppo,
         };
         self.pagg = PerturberAgg::default();
@@ -566,7 +575,8 @@ impl Core {
     /// B holds anything) and then carries its stored z as `base`.
     pub fn sample(&mut self, count: u32) -> Result<Vec<v1::SceneAssignment>, String> {
         let n = self.source.len() as u64;
-        let p_b = self.p_buffer();
+        let progress = self.schedule_progress();
+        let p_b = self.cfg.p_buffer_at(progress);
         let mut out = Vec::with_capacity(count as usize);
         for _ in 0..count {
             let from_b = p_b > 0.0 && self.rng.f32() < p_b;
@@ -579,6 +589,7 @@ impl Core {
                     seed: self.rng.next_u64(),
                     scene_index: e.scene_index,
                     base: Some(tpsp_proto::convert::perturbation_to_proto(&e.z)),
+                    as_drawn: false,
                 });
                 self.drawn_from_buffer += 1;
                 continue;
@@ -589,7 +600,9 @@ impl Core {
                 Some(u) => u[self.rng.below(u.len() as u64) as usize] as u64,
             };
             let scene_id = self.source.id(idx as usize).map_err(|e| e.to_string())?;
-            out.push(v1::SceneAssignment { scene_id, seed: self.rng.next_u64(), scene_index: idx, base: None });
+            let seed = self.rng.next_u64();
+            let as_drawn = self.cfg.buffer.runs_as_drawn(seed, progress);
+            out.push(v1::SceneAssignment { scene_id, seed, scene_index: idx, base: None, as_drawn });
             self.drawn_from_data += 1;
         }
         Ok(out)
@@ -875,6 +888,7 @@ mod tests {
         c.publish(snap(3)).unwrap();
         let row = &c.last_row;
         assert_eq!(row.goal_rate_original, Some(1.0), "one unperturbed episode, reached");
+        assert_eq!(row.perturbed_share, 0.5, "one of the two episodes ran perturbed");
         assert!((row.goal_rate - 0.5).abs() < 1e-9);
         assert!((row.schedule_progress - 0.1).abs() < 1e-6, "{}", row.schedule_progress);
         // A resumed coordinator takes the clock from the last row, not from env steps.
@@ -886,6 +900,57 @@ mod tests {
             ..Default::default()
         });
         assert!((r.schedule_progress() - 0.3).abs() < 1e-6);
+    }
+
+    /// With the gate on, the scenes from D that run as drawn follow its clock: all of them at
+    /// clock 0, `original_share` of them once the clock passes `gate_ramp`, and all again when
+    /// the gate walks the clock back to 0.
+    #[test]
+    fn the_schedule_gate_takes_g_phis_share_of_d_back_with_its_clock() {
+        let mut cfg = RunConfig::default();
+        cfg.run.env_steps = 10_000;
+        cfg.run.scenes = "gen:*@0..50".into();
+        cfg.perturber.enabled = true;
+        cfg.buffer.original_share = 0.5;
+        cfg.buffer.gate_goal_rate = 0.8;
+        cfg.buffer.gate_window = 50;
+        cfg.buffer.gate_ramp = 0.1;
+        let source = Arc::new(SceneSource::parse(&cfg.run.scenes).unwrap());
+        let mut c = Core::new(cfg, "t".into(), source, None);
+        c.publish(Snapshot { version: 1, env_steps: 0, bytes: Arc::new(vec![1]), ppo: None }).unwrap();
+        let share = |c: &mut Core| {
+            let a = c.sample(4_000).unwrap();
+            assert!(a.iter().all(|s| s.base.is_none()), "B is empty");
+            a.iter().filter(|s| s.as_drawn).count() as f64 / a.len() as f64
+        };
+        assert_eq!(share(&mut c), 1.0, "clock 0: every scene from D runs as drawn");
+        let ep = |goal: bool| tpsp_proto::convert::EpisodeReport { goal, ..episode(10, 0.0, 0.0) };
+        c.report(&(0..50).map(|_| ep(true)).collect::<Vec<_>>(), 500);
+        // Clock 500 of 10,000 = 0.05, half of the ramp: 1 − 0.5 × 0.5 = 0.75 as drawn.
+        let s = share(&mut c);
+        assert!((s - 0.75).abs() < 0.03, "{s}");
+        c.report(&[ep(true)], 1_500);
+        let s = share(&mut c);
+        assert!((s - 0.5).abs() < 0.03, "clock 0.2, past the ramp: original_share; got {s}");
+        // 25 of the last 50 reached: below 0.8, the clock walks back past 0 and clamps there.
+        c.report(&(0..25).map(|_| ep(false)).collect::<Vec<_>>(), 5_000);
+        assert_eq!(c.schedule_progress(), 0.0);
+        assert_eq!(share(&mut c), 1.0, "the gate closed: G_φ's share of D is back to 0");
+    }
+
+    /// The learner's relay address is its Join's, and goes with its member entry.
+    #[test]
+    fn the_learner_relay_address_follows_the_learner() {
+        let mut c = core(1000);
+        c.join(v1::Role::Learner, "learner-0".into(), None).unwrap();
+        assert_eq!(c.learner_relay_addr, None, "a learner without a relay");
+        c.join(v1::Role::Learner, "learner-0".into(), Some("http://10.0.0.2:50063".into())).unwrap();
+        assert_eq!(c.learner_relay_addr.as_deref(), Some("http://10.0.0.2:50063"));
+        assert_eq!(c.perturber_addr, None, "the learner's address is not the perturber's");
+        c.cfg.coordinator.lease_ms = 0;
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        c.expire();
+        assert_eq!(c.learner_relay_addr, None);
     }
 
     #[test]

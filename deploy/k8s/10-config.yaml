@@ -22,6 +22,10 @@ data:
     [coordinator]
     addr = "0.0.0.0:50061"
 
+    [learner]
+    # The trajectory relay for the actors of node 1 (Service tpsp-learner-relay, 40-node0.yaml).
+    relay_addr = "0.0.0.0:50063"
+
     [perturber]
     enabled = true
     mode = "tpsp"

@@ -1,6 +1,8 @@
 # Node 0 of 2 (ARCHITECTURE §11): one pod holding the learner and actors 0–7, one per GPU, which
 # hand it trajectory chunks over iceoryx2 in the pod's shared memory (the emptyDir volumes at
-# /dev/shm and /tmp/iceoryx2, mounted in every container). Label the node first:
+# /dev/shm and /tmp/iceoryx2, mounted in every container). The learner also serves the
+# trajectory relay (tpsp.v1.TrajectoryRelay, port 50063, Service tpsp-learner-relay at the end of
+# this file) for node 1's actors. Label the node first:
 #   kubectl label node <node-0> tpsp.io/node=0
 # The coordinator and the perturber (their own Deployments) are placed on this node too.
 #
@@ -30,8 +32,12 @@ spec:
         - name: learner
           image: tpsp:local
           imagePullPolicy: Never
+          # The trajectory relay (learner.relay_addr in 10-config.yaml) for node 1's actors, by
+          # the name of the Service below.
           command: [learner, --coordinator, "http://tpsp-coordinator:50061", --name, learner-0,
-                    --run-dir, /runs/tpsp_cluster]
+                    --run-dir, /runs/tpsp_cluster, --relay-advertise, "http://tpsp-learner-relay:50063"]
+          ports:
+            - {name: relay, containerPort: 50063}
           env:
             - {name: RUST_LOG, value: info}
             - name: TPSP_TOKEN
@@ -164,3 +170,15 @@ spec:
           emptyDir: {medium: Memory, sizeLimit: 64Mi}
         - name: runs
           persistentVolumeClaim: {claimName: tpsp-runs}
+---
+# The learner's trajectory relay, for actors on other nodes (41-node1.yaml, `--transport grpc`).
+apiVersion: v1
+kind: Service
+metadata:
+  name: tpsp-learner-relay
+  namespace: tpsp
+  labels: {app.kubernetes.io/name: tpsp-learner-relay, app.kubernetes.io/part-of: tpsp}
+spec:
+  selector: {app.kubernetes.io/name: tpsp-node0}
+  ports:
+    - {name: relay, port: 50063, targetPort: relay, appProtocol: grpc}

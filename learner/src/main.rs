@@ -10,11 +10,12 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
-use tpsp_learner::batcher::{Batcher, Returns};
+use tpsp_learner::batcher::Returns;
+use tpsp_learner::intake::{Intake, Source};
 use tpsp_learner::ppo::{Batch, PpoConfig, update};
 use tpsp_policy::optim::{AdamW, AdamWConfig};
 use tpsp_policy::{Policy, PolicyConfig, SnapshotMeta};
-use tpsp_proto::chunk::{ChunkView, Expectation};
+use tpsp_proto::chunk::{ChunkLayout, Expectation};
 use tpsp_proto::client::{CoordinatorClient, connect};
 use tpsp_proto::config::RunConfig;
 use tpsp_proto::shm::ChunkSubscriber;
@@ -33,6 +34,10 @@ struct Args {
     /// Run directory (checkpoints go to DIR/checkpoints).
     #[arg(long)]
     run_dir: PathBuf,
+    /// The trajectory relay's address as actors reach it (default: the scheme and the bound
+    /// address, with this host's name for an unspecified IP such as 0.0.0.0).
+    #[arg(long)]
+    relay_advertise: Option<String>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -46,6 +51,20 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::from(2)
         }
     }
+}
+
+/// `scheme://bound`, with this host's name in place of an unspecified IP (0.0.0.0, ::), which
+/// no actor can connect to.
+fn advertised(scheme: &str, bound: std::net::SocketAddr) -> String {
+    if !bound.ip().is_unspecified() {
+        return format!("{scheme}://{bound}");
+    }
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "127.0.0.1".into());
+    format!("{scheme}://{host}:{}", bound.port())
 }
 
 fn latest_checkpoint(dir: &Path) -> Option<u64> {
@@ -107,7 +126,38 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let cfg = RunConfig::from_layers(&[&join.config_toml], &[]).context("the coordinator's config")?;
     let l = cfg.learner.clone();
     let layout = cfg.sim.obs;
-    tracing::info!(worker_id = join.worker_id, run_id = %join.run_id, "joined");
+    // The trajectory relay: bound now, served once the loop's state exists, and advertised by
+    // joining again under the same name (the coordinator replaces the entry).
+    let relay = if l.relay_addr.is_empty() {
+        None
+    } else {
+        let want: std::net::SocketAddr = l.relay_addr.parse().context("learner.relay_addr")?;
+        let listener = rt
+            .block_on(tokio::net::TcpListener::bind(want))
+            .with_context(|| format!("binding the trajectory relay on {want}"))?;
+        let bound = listener.local_addr()?;
+        let tls = match tpsp_proto::tls::TlsFiles::from_env()? {
+            Some(f) => f.server_config()?,
+            None => None,
+        };
+        let scheme = if tls.is_some() { "https" } else { "http" };
+        let advertise = args.relay_advertise.clone().unwrap_or_else(|| advertised(scheme, bound));
+        Some((listener, tls, advertise))
+    };
+    let advertise_addr = relay.as_ref().map(|r| r.2.clone()).unwrap_or_default();
+    let join = if advertise_addr.is_empty() {
+        join
+    } else {
+        rt.block_on(client.join(v1::JoinRequest {
+            role: v1::Role::Learner as i32,
+            name: args.name.clone(),
+            advertise_addr: advertise_addr.clone(),
+            ..Default::default()
+        }))
+        .context("joining the coordinator with the relay's address")?
+        .into_inner()
+    };
+    tracing::info!(worker_id = join.worker_id, run_id = %join.run_id, relay = %advertise_addr, "joined");
     let device = Device::Cpu;
     let ckpt_dir = args.run_dir.join("checkpoints");
     std::fs::create_dir_all(&ckpt_dir)?;
@@ -185,7 +235,12 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let worker_id = Arc::new(AtomicU64::new(join.worker_id));
     {
         let (mut hb, stop, id, lease) = (client.clone(), stop.clone(), worker_id.clone(), join.lease_ms);
-        let rejoin = v1::JoinRequest { role: v1::Role::Learner as i32, name: args.name.clone(), ..Default::default() };
+        let rejoin = v1::JoinRequest {
+            role: v1::Role::Learner as i32,
+            name: args.name.clone(),
+            advertise_addr: advertise_addr.clone(),
+            ..Default::default()
+        };
         rt.spawn(async move {
             loop {
                 tokio::time::sleep(Duration::from_millis((lease / 3).max(100) as u64)).await;
@@ -234,31 +289,63 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let returns = Returns { gamma: l.gamma, lambda: l.gae_lambda, bootstrap_time_limit: l.bootstrap_time_limit };
     let mut rng = Rng::stream(cfg.run.seed, 0x1EA7);
     let mut batch = Batch::default();
-    let mut batcher = Batcher::default();
-    let (mut dropped_bad, mut dropped_stale) = (0u64, 0u64);
-    // The counts already reported with a published version.
+    let mut intake = Intake::new(expect, returns, l.max_policy_lag);
+    let mut relay_stats: Option<std::sync::Arc<tpsp_proto::relay::RelayStats>> = None;
+    // The relay's chunks, checked by its handler, queue here (RELAY_QUEUE deep).
+    let mut relay_rx = match relay {
+        None => None,
+        Some((listener, tls, advertise)) => {
+            let chunk = ChunkLayout::new(cfg.actor.num_envs as usize, cfg.actor.chunk_steps as usize, layout.dim())?;
+            let (svc, rx) = tpsp_proto::relay::RelayService::new(expect, cfg.effective_token());
+            let stats = svc.stats();
+            let mut builder = tpsp_proto::relay::server_builder(&chunk);
+            if let Some(c) = tls {
+                builder = builder.tls_config(c)?;
+            }
+            let (health, health_service) = rt.block_on(async {
+                let (h, s) = tonic_health::server::health_reporter();
+                h.set_serving::<tpsp_proto::v1::trajectory_relay_server::TrajectoryRelayServer<
+                    tpsp_proto::relay::RelayService,
+                >>()
+                .await;
+                (h, s)
+            });
+            let router = builder
+                .layer(tpsp_proto::size_limit::SizeStatusLayer)
+                .add_service(health_service)
+                .add_service(svc.into_server(&chunk));
+            let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+            rt.spawn(async move {
+                let _keep = health;
+                if let Err(e) = router.serve_with_incoming(incoming).await {
+                    tracing::error!("the trajectory relay stopped: {e}");
+                }
+            });
+            eprintln!("learner: trajectory relay on {advertise}");
+            relay_stats = Some(stats);
+            Some(rx)
+        }
+    };
     let (mut dropped_bad_reported, mut dropped_stale_reported) = (0u64, 0u64);
-    let (mut chunk_version_min, mut chunk_version_max) = (u64::MAX, 0u64);
     let loop_start = phases.wall();
+    // A bad chunk: counted, and logged (the relay's handler has already refused it).
+    let warn_bad = |e: &dyn std::fmt::Display, source: Source, n: u64| {
+        tracing::warn!("dropped a bad chunk from {source:?} ({n} so far): {e}");
+    };
     while !stop.load(Ordering::SeqCst) && !sub.termination_requested() {
         let recv = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.recv").entered();
-        let got = match sub.recv_timeout(Duration::from_millis(200), |bytes| match ChunkView::parse(bytes, &expect) {
-            Ok(c) => {
-                let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
-                if c.policy_version() + l.max_policy_lag < version {
-                    dropped_stale += 1;
-                } else {
-                    chunk_version_min = chunk_version_min.min(c.policy_version());
-                    chunk_version_max = chunk_version_max.max(c.policy_version());
-                    batcher.push(&c, returns, &mut batch);
-                }
+        // Shared memory and the relay in turn: one chunk from each that has one, and a short
+        // wait on the relay (or the usual one on shared memory without it) when neither had.
+        let take = |bytes: &[u8], source: Source, intake: &mut Intake, batch: &mut Batch| {
+            let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
+            if let Err(e) = intake.take(bytes, source, version, batch) {
+                warn_bad(&e, source, intake.dropped_bad());
             }
-            Err(e) => {
-                dropped_bad += 1;
-                tracing::warn!("dropped a bad chunk ({} so far): {e}", dropped_bad);
-            }
-        }) {
-            Ok(g) => g,
+        };
+        let wait = if relay_rx.is_some() { Duration::ZERO } else { Duration::from_millis(200) };
+        let shm = sub.recv_timeout(wait, |bytes| take(bytes, Source::Shm, &mut intake, &mut batch));
+        let mut got = match shm {
+            Ok(g) => g.is_some(),
             // SIGTERM/SIGINT interrupt iceoryx2's wait: stop gracefully with a checkpoint.
             Err(e) if sub.termination_requested() || e.to_string().contains("Interrupt") => {
                 tracing::info!("interrupted ({e}); stopping");
@@ -266,8 +353,23 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             }
             Err(e) => return Err(e.into()),
         };
+        if let Some(rx) = relay_rx.as_mut() {
+            let next = match rx.try_recv() {
+                Ok(c) => Some(c),
+                Err(_) if got => None,
+                Err(_) => rt
+                    .block_on(async { tokio::time::timeout(Duration::from_millis(2), rx.recv()).await })
+                    .ok()
+                    .flatten(),
+            };
+            if let Some(c) = next {
+                let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
+                intake.take_checked(&c, version, &mut batch);
+                got = true;
+            }
+        }
         drop(recv);
-        if got.is_none() || batch.len() < l.batch_size as usize {
+        if !got || batch.len() < l.batch_size as usize {
             continue;
         }
         env_steps += batch.len() as u64;
@@ -275,6 +377,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         let update_span = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.update").entered();
         let mut ppo_stats = None;
         let (stale_before, bad_before) = (dropped_stale_reported, dropped_bad_reported);
+        let (dropped_stale, dropped_bad) = (intake.dropped_stale(), intake.dropped_bad());
         if l.anneal_lr {
             // The share of the budget left before this batch; never quite 0.
             let left = 1.0 - (env_steps - batch.len() as u64) as f64 / cfg.run.env_steps.max(1) as f64;
@@ -324,11 +427,14 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
             "perf/publish_fraction" = phases.seconds("learner.publish") / elapsed,
             dropped_bad,
             dropped_stale,
-            chunk_version_min,
-            chunk_version_max,
+            chunk_version_min = intake.version_min,
+            chunk_version_max = intake.version_max,
+            chunks_shm = intake.taken.shm,
+            chunks_relay = intake.taken.relay,
+            relay_refused = relay_stats.as_ref().map_or(0, |r| r.refused.load(Ordering::Relaxed)),
             "batch done"
         );
-        (chunk_version_min, chunk_version_max) = (u64::MAX, 0);
+        intake.reset_versions();
         batch.clear();
         version += 1;
         {
@@ -338,7 +444,16 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         checkpoint(&policy, &opt, version, env_steps)?;
     }
     checkpoint(&policy, &opt, version, env_steps)?;
-    tracing::info!(version, dropped_bad, dropped_stale, phases = %phases.fractions(), "stopping");
+    let (dropped_bad, dropped_stale) = (intake.dropped_bad(), intake.dropped_stale());
+    tracing::info!(
+        version,
+        dropped_bad,
+        dropped_stale,
+        chunks_shm = intake.taken.shm,
+        chunks_relay = intake.taken.relay,
+        phases = %phases.fractions(),
+        "stopping"
+    );
     if dropped_bad > 0 {
         tracing::warn!("{dropped_bad} bad chunks were dropped during the run");
     }
@@ -348,6 +463,15 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_relay_is_advertised_by_a_name_actors_can_reach() {
+        assert_eq!(advertised("http", "127.0.0.1:50063".parse().unwrap()), "http://127.0.0.1:50063");
+        assert_eq!(advertised("https", "[::1]:7".parse().unwrap()), "https://[::1]:7");
+        // 0.0.0.0 is no address to connect to: the host's name stands in for it.
+        let a = advertised("http", "0.0.0.0:50063".parse().unwrap());
+        assert!(a.starts_with("http://") && a.ends_with(":50063") && !a.contains("0.0.0.0"), "{a}");
+    }
 
     #[test]
     fn only_the_newest_transient_checkpoint_stays_beside_the_milestones() {

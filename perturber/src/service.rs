@@ -704,7 +704,13 @@ mod tests {
     }
 
     fn assignment(c: &PerturberCore, idx: u64) -> v1::SceneAssignment {
-        v1::SceneAssignment { scene_id: c.source.id(idx as usize).unwrap(), seed: idx, scene_index: idx, base: None }
+        v1::SceneAssignment {
+            scene_id: c.source.id(idx as usize).unwrap(),
+            seed: idx,
+            scene_index: idx,
+            base: None,
+            as_drawn: false,
+        }
     }
 
     fn perturb(c: &mut PerturberCore, version: u64, n: u64) -> Result<v1::PerturbReply, Status> {

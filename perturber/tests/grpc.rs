@@ -44,8 +44,13 @@ async fn serve(mode: &str, max_bytes: usize) -> (Core, Arc<SceneSource>, Client)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
     let (_core, source, mut client) = serve("tpsp_no_pa", 16 << 20).await;
-    let scene =
-        |i: u64| v1::SceneAssignment { scene_id: source.id(i as usize).unwrap(), seed: i, scene_index: i, base: None };
+    let scene = |i: u64| v1::SceneAssignment {
+        scene_id: source.id(i as usize).unwrap(),
+        seed: i,
+        scene_index: i,
+        base: None,
+        as_drawn: false,
+    };
     let reply = client
         .perturb(v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: (0..4).map(scene).collect() })
         .await
@@ -84,8 +89,13 @@ async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stats_answer_while_the_core_is_busy_and_oversize_is_resource_exhausted() {
     let (core, source, mut client) = serve("random", 4 << 10).await;
-    let scene =
-        |i: u64| v1::SceneAssignment { scene_id: source.id(i as usize).unwrap(), seed: i, scene_index: i, base: None };
+    let scene = |i: u64| v1::SceneAssignment {
+        scene_id: source.id(i as usize).unwrap(),
+        seed: i,
+        scene_index: i,
+        base: None,
+        as_drawn: false,
+    };
     client
         .perturb(v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: (0..3).map(scene).collect() })
         .await
@@ -108,7 +118,7 @@ async fn stats_answer_while_the_core_is_busy_and_oversize_is_resource_exhausted(
     holder.join().unwrap();
 
     // 200 scene ids of 64 bytes: well over the 4 KiB limit.
-    let long = v1::SceneAssignment { scene_id: "x".repeat(64), seed: 0, scene_index: 0, base: None };
+    let long = v1::SceneAssignment { scene_id: "x".repeat(64), seed: 0, scene_index: 0, base: None, as_drawn: false };
     let e = client
         .perturb(v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: vec![long; 200] })
         .await

@@ -41,8 +41,8 @@ pub type CoordinatorClient = v1::coordinator_client::CoordinatorClient<Intercept
 pub type PerturberClient = v1::perturber_client::PerturberClient<InterceptedService<Channel, Auth>>;
 
 /// The endpoint for `url`: TCP no-delay, a 2 s connect timeout, and TLS when `tls` has a CA
-/// (an `http://` address is then taken as `https://`).
-fn endpoint(url: &str, tls: Option<&TlsFiles>) -> Result<Endpoint, ClientError> {
+/// (an `http://` address is then taken as `https://`). No call timeout: callers set their own.
+pub(crate) fn endpoint_for(url: &str, tls: Option<&TlsFiles>) -> Result<Endpoint, ClientError> {
     let tls = match tls {
         Some(f) => f.client_config()?,
         None => None,
@@ -58,10 +58,17 @@ fn endpoint(url: &str, tls: Option<&TlsFiles>) -> Result<Endpoint, ClientError> 
     Ok(ep)
 }
 
+/// A channel to `url` once (no retries), over TLS when the environment asks for it: for callers
+/// of services other than the roles' own (gRPC health).
+pub async fn connect_channel(url: &str, timeout: Duration) -> Result<Channel, ClientError> {
+    let ep = endpoint_for(url, TlsFiles::from_env()?.as_ref())?.timeout(timeout);
+    ep.connect().await.map_err(|e| ClientError::Unreachable(url.into(), Duration::from_secs(2), chain(&e)))
+}
+
 /// Connect to a perturber at `url` once (no retries: callers fall back and try again later),
 /// over TLS when the environment asks for it.
 pub async fn connect_perturber(url: &str) -> Result<PerturberClient, ClientError> {
-    let ep = endpoint(url, TlsFiles::from_env()?.as_ref())?.timeout(Duration::from_secs(30));
+    let ep = endpoint_for(url, TlsFiles::from_env()?.as_ref())?.timeout(Duration::from_secs(30));
     let ch = ep.connect().await.map_err(|e| ClientError::Unreachable(url.into(), Duration::from_secs(2), chain(&e)))?;
     Ok(v1::perturber_client::PerturberClient::with_interceptor(ch, Auth::from_env()).max_decoding_message_size(8 << 20))
 }
@@ -136,7 +143,7 @@ pub async fn connect_with(
     timeout: Duration,
     tls: Option<&TlsFiles>,
 ) -> Result<CoordinatorClient, ClientError> {
-    let ep = endpoint(url, tls)?;
+    let ep = endpoint_for(url, tls)?;
     let deadline = Instant::now() + timeout;
     loop {
         match ep.connect().await {

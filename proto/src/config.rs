@@ -67,11 +67,26 @@ pub struct ActorSection {
     pub sim_threads: u32,
     /// Scene assignments fetched per SampleScenes call (default 64).
     pub scene_prefetch: u32,
+    /// How chunks reach the learner (default "shm"): "shm" (iceoryx2 shared memory, the
+    /// learner's host only), "grpc" (the learner's trajectory relay, `learner.relay_addr`, from
+    /// anywhere), or "auto" (shared memory when the learner subscribes within a few seconds,
+    /// the relay otherwise). `actor --transport` overrides it for one actor.
+    pub transport: String,
 }
+
+/// The chunk transports of `actor.transport`.
+pub const TRANSPORTS: &[&str] = &["shm", "grpc", "auto"];
 
 impl Default for ActorSection {
     fn default() -> Self {
-        ActorSection { num_actors: 2, num_envs: 64, chunk_steps: 64, sim_threads: 1, scene_prefetch: 64 }
+        ActorSection {
+            num_actors: 2,
+            num_envs: 64,
+            chunk_steps: 64,
+            sim_threads: 1,
+            scene_prefetch: 64,
+            transport: "shm".into(),
+        }
     }
 }
 
@@ -129,6 +144,10 @@ pub struct LearnerSection {
     /// A fresh policy starts from a steering prior: actor bias −½(steer/σ)² with this σ in rad
     /// (default 0: the uniform start of an orthogonal init; see `Policy::set_steer_prior`).
     pub steer_prior_rad: f32,
+    /// Serve the trajectory relay (tpsp.v1.TrajectoryRelay) on this address, for actors with
+    /// `actor.transport = "grpc"` (default empty: none; port 0 picks a free one). The learner
+    /// takes chunks from shared memory and the relay at once.
+    pub relay_addr: String,
 }
 
 impl Default for LearnerSection {
@@ -154,6 +173,7 @@ impl Default for LearnerSection {
             threads: 2,
             steer_prior_rad: 0.0,
             factored_actions: false,
+            relay_addr: String::new(),
         }
     }
 }
@@ -288,21 +308,43 @@ pub struct BufferSection {
     pub gate_goal_rate: f32,
     /// Unperturbed training episodes behind the gate's goal rate (default 500).
     pub gate_window: u32,
+    /// With the gate on, G_φ's share of the scenes from D follows its clock too (ours; default
+    /// 0.1): every scene from D runs as drawn while the clock is at 0, and the share that runs
+    /// as drawn falls linearly to `original_share` as the clock reaches this fraction of the
+    /// budget. So a gate that walks the clock back to 0 takes every perturbation out of
+    /// training (p_B is then `p_start`), not only the growth of λ and p_B.
+    pub gate_ramp: f32,
 }
 
 impl BufferSection {
-    /// Does the scene drawn from D with episode seed `seed` run as drawn
-    /// ([`BufferSection::original_share`])? A pure function of the seed.
-    pub fn runs_as_drawn(&self, seed: u64) -> bool {
-        if self.original_share <= 0.0 {
+    /// The share of the scenes from D that run as drawn with the schedules at `progress`:
+    /// `original_share` without the schedule gate; with it, 1 at clock 0, falling linearly to
+    /// `original_share` at clock `gate_ramp` ([`BufferSection::gate_ramp`]).
+    pub fn original_share_at(&self, progress: f32) -> f32 {
+        if self.gate_goal_rate <= 0.0 {
+            return self.original_share;
+        }
+        let t = (progress / self.gate_ramp.max(f32::MIN_POSITIVE)).clamp(0.0, 1.0);
+        1.0 - (1.0 - self.original_share) * t
+    }
+
+    /// Does the scene drawn from D with episode seed `seed` run as drawn, with the schedules at
+    /// `progress` ([`BufferSection::original_share_at`])? A pure function of the seed and the
+    /// share; the scenes that run as drawn at one share are among those at any larger one.
+    pub fn runs_as_drawn(&self, seed: u64, progress: f32) -> bool {
+        let share = self.original_share_at(progress);
+        if share <= 0.0 {
             return false;
+        }
+        if share >= 1.0 {
+            return true;
         }
         // SplitMix64 finaliser of the seed → a uniform in [0, 1).
         let mut z = seed ^ 0x0816_1A1E_5CE7_E5ED;
         z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
         z ^= z >> 31;
-        ((z >> 11) as f64 / (1u64 << 53) as f64) < self.original_share as f64
+        ((z >> 11) as f64 / (1u64 << 53) as f64) < share as f64
     }
 }
 
@@ -316,6 +358,7 @@ impl Default for BufferSection {
             original_share: 0.0,
             gate_goal_rate: 0.0,
             gate_window: 500,
+            gate_ramp: 0.1,
         }
     }
 }
@@ -534,7 +577,13 @@ impl RunConfig {
         if a.sim_threads == 0 || a.scene_prefetch == 0 {
             e.push("actor.sim_threads and actor.scene_prefetch must be ≥ 1".into());
         }
+        if !TRANSPORTS.contains(&a.transport.as_str()) {
+            e.push(format!("actor.transport must be one of {}, got {:?}", TRANSPORTS.join(" | "), a.transport));
+        }
         let l = &self.learner;
+        if !l.relay_addr.is_empty() && l.relay_addr.parse::<std::net::SocketAddr>().is_err() {
+            e.push(format!("learner.relay_addr must be empty or host:port (an IP address), got {:?}", l.relay_addr));
+        }
         if l.minibatch_size == 0 || l.batch_size < l.minibatch_size {
             e.push(format!(
                 "learner.batch_size ({}) must be ≥ learner.minibatch_size ({}) ≥ 1",
@@ -625,6 +674,9 @@ impl RunConfig {
         if !(1..=MAX_GATE_WINDOW).contains(&b.gate_window) {
             e.push(format!("buffer.gate_window must be in 1..={MAX_GATE_WINDOW}, got {}", b.gate_window));
         }
+        if !(b.gate_ramp > 0.0 && b.gate_ramp <= 1.0) {
+            e.push(format!("buffer.gate_ramp must be in (0, 1], got {}", b.gate_ramp));
+        }
         for (k, v) in [
             ("buffer.p_start", b.p_start),
             ("buffer.p_end", b.p_end),
@@ -683,15 +735,37 @@ mod tests {
     #[test]
     fn original_share_picks_a_seeded_subset_of_that_size() {
         let b = |share| BufferSection { original_share: share, ..BufferSection::default() };
-        let frac = |share| (0..20_000u64).filter(|&s| b(share).runs_as_drawn(s)).count() as f64 / 20_000.0;
+        let frac = |share| (0..20_000u64).filter(|&s| b(share).runs_as_drawn(s, 0.0)).count() as f64 / 20_000.0;
         assert_eq!(frac(0.0), 0.0);
         assert_eq!(frac(1.0), 1.0);
         assert!((frac(0.3) - 0.3).abs() < 0.015, "{}", frac(0.3));
         // A function of the seed: the same seeds every time, nested as the share grows.
-        assert!((0..1000u64).all(|s| b(0.3).runs_as_drawn(s) == b(0.3).runs_as_drawn(s)));
-        assert!((0..1000u64).all(|s| !b(0.3).runs_as_drawn(s) || b(0.6).runs_as_drawn(s)));
+        assert!((0..1000u64).all(|s| b(0.3).runs_as_drawn(s, 0.5) == b(0.3).runs_as_drawn(s, 0.5)));
+        assert!((0..1000u64).all(|s| !b(0.3).runs_as_drawn(s, 0.0) || b(0.6).runs_as_drawn(s, 0.0)));
+        // Without the gate the share does not move with the clock.
+        assert!((0..1000u64).all(|s| b(0.3).runs_as_drawn(s, 0.0) == b(0.3).runs_as_drawn(s, 1.0)));
         let bad = RunConfig { buffer: b(1.5), ..RunConfig::default() };
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn the_gate_ramps_g_phis_share_of_d_with_its_clock() {
+        let b = BufferSection { original_share: 0.5, gate_goal_rate: 0.85, gate_ramp: 0.1, ..BufferSection::default() };
+        // Hand-computed: 1 − (1 − 0.5)·min(1, p / 0.1).
+        for (p, want) in [(0.0, 1.0), (0.02, 0.9), (0.05, 0.75), (0.1, 0.5), (0.6, 0.5), (-1.0, 1.0)] {
+            assert!((b.original_share_at(p) - want).abs() < 1e-6, "p {p}: {} vs {want}", b.original_share_at(p));
+        }
+        // At clock 0 every scene from D runs as drawn; at 0.05 about three quarters.
+        assert!((0..1000u64).all(|s| b.runs_as_drawn(s, 0.0)));
+        let frac = (0..20_000u64).filter(|&s| b.runs_as_drawn(s, 0.05)).count() as f64 / 20_000.0;
+        assert!((frac - 0.75).abs() < 0.015, "{frac}");
+        // The gate off: the share is original_share at any clock.
+        let off = BufferSection { gate_goal_rate: 0.0, ..b.clone() };
+        assert_eq!(off.original_share_at(0.0), 0.5);
+        for bad in [0.0, -0.1, 1.5, f32::NAN] {
+            let c = RunConfig { buffer: BufferSection { gate_ramp: bad, ..b.clone() }, ..RunConfig::default() };
+            assert!(c.validate().unwrap_err().to_string().contains("buffer.gate_ramp"), "{bad}");
+        }
     }
 
     #[test]
@@ -793,5 +867,8 @@ mod tests {
         assert_eq!(e(&["buffer.gate_goal_rate=0.85", "buffer.gate_window=200"]), None);
         assert!(e(&["buffer.gate_goal_rate=1.5"]).unwrap().contains("buffer.gate_goal_rate"));
         assert!(e(&["buffer.gate_window=0"]).unwrap().contains("buffer.gate_window"));
+        assert_eq!(e(&["actor.transport=grpc", "learner.relay_addr=0.0.0.0:50063"]), None);
+        assert!(e(&["actor.transport=udp"]).unwrap().contains("actor.transport"));
+        assert!(e(&["learner.relay_addr=localhost"]).unwrap().contains("learner.relay_addr"));
     }
 }

@@ -4,6 +4,7 @@
 //!   (no system `protoc`), and [`FILE_DESCRIPTOR_SET`] for gRPC reflection.
 //! - [`chunk`]: the versioned trajectory chunk layout with its in-place writer and validating view.
 //! - [`shm`]: the iceoryx2 transport that moves chunk bytes from actors to the learner on one host.
+//! - [`relay`]: the same chunk bytes over gRPC (`tpsp.v1.TrajectoryRelay`), for actors on other hosts.
 //! - [`convert`]: checked conversions from protobuf messages into domain types, whose errors become
 //!   `INVALID_ARGUMENT`.
 //! - [`tls`]: optional TLS and mutual TLS for every gRPC link, set from the environment.
@@ -15,6 +16,7 @@ pub mod client;
 pub mod config;
 pub mod convert;
 pub mod lifetime;
+pub mod relay;
 pub mod shm;
 pub mod size_limit;
 pub mod telemetry;

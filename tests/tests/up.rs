@@ -51,6 +51,10 @@ fn up_trains_publishes_and_survives_a_killed_actor() {
             "perturber.update_interval=1",
             "--set",
             "perturber.update_batch=16",
+            // The schedule gate off: with it, no scene is perturbed until the policy reaches 85%
+            // of its goals, which a 60k-step run never does, and G_φ would not train.
+            "--set",
+            "buffer.gate_goal_rate=0",
         ])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

@@ -317,5 +317,18 @@ impl AlignedBuf {
     }
 }
 
+impl AsRef<[u8]> for AlignedBuf {
+    fn as_ref(&self) -> &[u8] {
+        self.as_bytes()
+    }
+}
+
+impl From<AlignedBuf> for bytes::Bytes {
+    /// Without a copy: the words move into the `Bytes`, which stays 8-byte aligned.
+    fn from(buf: AlignedBuf) -> Self {
+        bytes::Bytes::from_owner(buf)
+    }
+}
+
 #[cfg(test)]
 mod tests;

@@ -30,6 +30,14 @@ impl<'a> ChunkView<'a> {
     /// D = `expected.obs_dim`), exact total length, then every value: obs/logp/value/reward/
     /// trunc_value finite, done/truncated ∈ {0, 1}, action < [`NUM_ACTIONS`].
     pub fn parse(bytes: &'a [u8], expected: &Expectation) -> Result<Self, ChunkError> {
+        let view = Self::parse_shape(bytes, expected)?;
+        view.check_values()?;
+        Ok(view)
+    }
+
+    /// [`parse`](Self::parse) without the per-value checks: for bytes that passed `parse`
+    /// already and have not changed since (`crate::relay::CheckedChunk` holds such bytes).
+    pub(crate) fn parse_shape(bytes: &'a [u8], expected: &Expectation) -> Result<Self, ChunkError> {
         let addr_mod = bytes.as_ptr() as usize % BUFFER_ALIGN;
         if addr_mod != 0 {
             return Err(ChunkError::Misaligned { addr_mod });
@@ -57,9 +65,7 @@ impl<'a> ChunkView<'a> {
         if bytes.len() != layout.total_bytes() {
             return Err(ChunkError::BadLength { found: bytes.len(), expected: layout.total_bytes() });
         }
-        let view = Self { bytes, header, layout };
-        view.check_values()?;
-        Ok(view)
+        Ok(Self { bytes, header, layout })
     }
 
     fn check_values(&self) -> Result<(), ChunkError> {

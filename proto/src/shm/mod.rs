@@ -215,7 +215,7 @@ static TERMINATION_SEEN: AtomicBool = AtomicBool::new(false);
 /// True once SIGINT/SIGTERM was received, latched. Reads iceoryx2's signal handler (the one `Node::wait`
 /// reads), which registers itself on first use; needs no node, so the publisher's backpressure handler can ask
 /// from inside a blocked send.
-fn termination_requested() -> bool {
+pub fn termination_requested() -> bool {
     if TERMINATION_SEEN.load(Ordering::Acquire) {
         return true;
     }
