@@ -851,19 +851,26 @@ mod tests {
         }
     }
 
-    /// With `buffer.gate_goal_rate`, p_B follows the gate's clock: it rises while the
-    /// unperturbed episodes reach their goals, stands still on perturbed ones alone (the
-    /// window is empty), and falls back when they stop; the rows say where it stood.
-    #[test]
-    fn the_schedule_gate_drives_p_b() {
+    /// A core over 50 generated scenes, a 10,000-step budget, a perturber and the schedule gate
+    /// at 0.8 over 50 episodes, with `edit` applied to its config.
+    fn gated_core(edit: impl FnOnce(&mut RunConfig)) -> Core {
         let mut cfg = RunConfig::default();
         cfg.run.env_steps = 10_000;
         cfg.run.scenes = "gen:*@0..50".into();
         cfg.perturber.enabled = true;
         cfg.buffer.gate_goal_rate = 0.8;
         cfg.buffer.gate_window = 50;
+        edit(&mut cfg);
         let source = Arc::new(SceneSource::parse(&cfg.run.scenes).unwrap());
-        let mut c = Core::new(cfg, "t".into(), source, None);
+        Core::new(cfg, "t".into(), source, None)
+    }
+
+    /// With `buffer.gate_goal_rate`, p_B follows the gate's clock: it rises while the
+    /// unperturbed episodes reach their goals, stands still on perturbed ones alone (the
+    /// window is empty), and falls back when they stop; the rows say where it stood.
+    #[test]
+    fn the_schedule_gate_drives_p_b() {
+        let mut c = gated_core(|_| {});
         let snap = |version: u64| Snapshot { version, env_steps: 0, bytes: Arc::new(vec![1]), ppo: None };
         c.publish(snap(1)).unwrap();
         let ep = |goal: bool, perturbed: bool| tpsp_proto::convert::EpisodeReport {
@@ -907,16 +914,10 @@ mod tests {
     /// the gate walks the clock back to 0.
     #[test]
     fn the_schedule_gate_takes_g_phis_share_of_d_back_with_its_clock() {
-        let mut cfg = RunConfig::default();
-        cfg.run.env_steps = 10_000;
-        cfg.run.scenes = "gen:*@0..50".into();
-        cfg.perturber.enabled = true;
-        cfg.buffer.original_share = 0.5;
-        cfg.buffer.gate_goal_rate = 0.8;
-        cfg.buffer.gate_window = 50;
-        cfg.buffer.gate_ramp = 0.1;
-        let source = Arc::new(SceneSource::parse(&cfg.run.scenes).unwrap());
-        let mut c = Core::new(cfg, "t".into(), source, None);
+        let mut c = gated_core(|cfg| {
+            cfg.buffer.original_share = 0.5;
+            cfg.buffer.gate_ramp = 0.1;
+        });
         c.publish(Snapshot { version: 1, env_steps: 0, bytes: Arc::new(vec![1]), ppo: None }).unwrap();
         let share = |c: &mut Core| {
             let a = c.sample(4_000).unwrap();

@@ -308,20 +308,21 @@ pub struct BufferSection {
     pub gate_goal_rate: f32,
     /// Unperturbed training episodes behind the gate's goal rate (default 500).
     pub gate_window: u32,
-    /// With the gate on, G_φ's share of the scenes from D follows its clock too (ours; default
-    /// 0.1): every scene from D runs as drawn while the clock is at 0, and the share that runs
-    /// as drawn falls linearly to `original_share` as the clock reaches this fraction of the
-    /// budget. So a gate that walks the clock back to 0 takes every perturbation out of
-    /// training (p_B is then `p_start`), not only the growth of λ and p_B.
+    /// With the gate on and this > 0, G_φ's share of the scenes from D follows its clock too
+    /// (ours; default 0: off): every scene from D runs as drawn while the clock is at 0, and the
+    /// share that runs as drawn falls linearly to `original_share` as the clock reaches this
+    /// fraction of the budget. So a gate that walks the clock back to 0 takes every perturbation
+    /// out of training (p_B is then `p_start`), not only the growth of λ and p_B. Measured at
+    /// 0.1 (results/issue15/README.md, round 11) and not adopted.
     pub gate_ramp: f32,
 }
 
 impl BufferSection {
     /// The share of the scenes from D that run as drawn with the schedules at `progress`:
-    /// `original_share` without the schedule gate; with it, 1 at clock 0, falling linearly to
-    /// `original_share` at clock `gate_ramp` ([`BufferSection::gate_ramp`]).
+    /// `original_share` without the schedule gate or its ramp; with both, 1 at clock 0, falling
+    /// linearly to `original_share` at clock `gate_ramp` ([`BufferSection::gate_ramp`]).
     pub fn original_share_at(&self, progress: f32) -> f32 {
-        if self.gate_goal_rate <= 0.0 {
+        if self.gate_goal_rate <= 0.0 || self.gate_ramp <= 0.0 {
             return self.original_share;
         }
         let t = (progress / self.gate_ramp.max(f32::MIN_POSITIVE)).clamp(0.0, 1.0);
@@ -358,7 +359,7 @@ impl Default for BufferSection {
             original_share: 0.0,
             gate_goal_rate: 0.0,
             gate_window: 500,
-            gate_ramp: 0.1,
+            gate_ramp: 0.0,
         }
     }
 }
@@ -674,8 +675,8 @@ impl RunConfig {
         if !(1..=MAX_GATE_WINDOW).contains(&b.gate_window) {
             e.push(format!("buffer.gate_window must be in 1..={MAX_GATE_WINDOW}, got {}", b.gate_window));
         }
-        if !(b.gate_ramp > 0.0 && b.gate_ramp <= 1.0) {
-            e.push(format!("buffer.gate_ramp must be in (0, 1], got {}", b.gate_ramp));
+        if !(0.0..=1.0).contains(&b.gate_ramp) {
+            e.push(format!("buffer.gate_ramp must be in [0, 1] (0: off), got {}", b.gate_ramp));
         }
         for (k, v) in [
             ("buffer.p_start", b.p_start),
@@ -759,10 +760,13 @@ mod tests {
         assert!((0..1000u64).all(|s| b.runs_as_drawn(s, 0.0)));
         let frac = (0..20_000u64).filter(|&s| b.runs_as_drawn(s, 0.05)).count() as f64 / 20_000.0;
         assert!((frac - 0.75).abs() < 0.015, "{frac}");
-        // The gate off: the share is original_share at any clock.
+        // The gate off, or its ramp: the share is original_share at any clock.
         let off = BufferSection { gate_goal_rate: 0.0, ..b.clone() };
         assert_eq!(off.original_share_at(0.0), 0.5);
-        for bad in [0.0, -0.1, 1.5, f32::NAN] {
+        let no_ramp = BufferSection { gate_ramp: 0.0, ..b.clone() };
+        assert_eq!((no_ramp.original_share_at(0.0), no_ramp.original_share_at(0.05)), (0.5, 0.5));
+        assert_eq!(BufferSection::default().gate_ramp, 0.0, "off by default");
+        for bad in [-0.1, 1.5, f32::NAN] {
             let c = RunConfig { buffer: BufferSection { gate_ramp: bad, ..b.clone() }, ..RunConfig::default() };
             assert!(c.validate().unwrap_err().to_string().contains("buffer.gate_ramp"), "{bad}");
         }
