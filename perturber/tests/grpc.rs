@@ -41,16 +41,21 @@ async fn serve(mode: &str, max_bytes: usize) -> (Core, Arc<SceneSource>, Client)
     (core, source, client)
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
-    let (_core, source, mut client) = serve("tpsp_no_pa", 16 << 20).await;
-    let scene = |i: u64| v1::SceneAssignment {
+/// Scene `i` of `source`, from D, with seed `i`.
+fn assignment(source: &SceneSource, i: u64) -> v1::SceneAssignment {
+    v1::SceneAssignment {
         scene_id: source.id(i as usize).unwrap(),
         seed: i,
         scene_index: i,
         base: None,
         as_drawn: false,
-    };
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
+    let (_core, source, mut client) = serve("tpsp_no_pa", 16 << 20).await;
+    let scene = |i: u64| assignment(&source, i);
     let reply = client
         .perturb(v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: (0..4).map(scene).collect() })
         .await
@@ -89,13 +94,7 @@ async fn bad_requests_are_invalid_argument_and_serving_goes_on() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stats_answer_while_the_core_is_busy_and_oversize_is_resource_exhausted() {
     let (core, source, mut client) = serve("random", 4 << 10).await;
-    let scene = |i: u64| v1::SceneAssignment {
-        scene_id: source.id(i as usize).unwrap(),
-        seed: i,
-        scene_index: i,
-        base: None,
-        as_drawn: false,
-    };
+    let scene = |i: u64| assignment(&source, i);
     client
         .perturb(v1::PerturbRequest { worker_id: 1, policy_version: 1, scenes: (0..3).map(scene).collect() })
         .await

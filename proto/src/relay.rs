@@ -47,14 +47,6 @@ impl CheckedChunk {
         ChunkView::parse_shape(&self.bytes, &self.expect).expect("checked by the relay's handler; Bytes do not change")
     }
 
-    pub fn len(&self) -> usize {
-        self.bytes.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.bytes.is_empty()
-    }
-
     pub fn bytes(&self) -> &[u8] {
         &self.bytes
     }
@@ -204,7 +196,6 @@ pub async fn connect_relay(url: &str, tls: Option<&TlsFiles>, max_message: usize
 #[derive(Debug)]
 pub struct RelaySender {
     tx: mpsc::Sender<Bytes>,
-    sent: Arc<AtomicU64>,
     rt: tokio::runtime::Handle,
 }
 
@@ -224,9 +215,8 @@ impl RelaySender {
         max_message: usize,
     ) -> Self {
         let (tx, rx) = mpsc::channel(RELAY_QUEUE);
-        let sent = Arc::new(AtomicU64::new(0));
-        rt.spawn(pump(rx, addr, worker_id, tls, max_message, Arc::clone(&sent)));
-        RelaySender { tx, sent, rt: rt.clone() }
+        rt.spawn(pump(rx, addr, worker_id, tls, max_message));
+        RelaySender { tx, rt: rt.clone() }
     }
 
     /// Queue one chunk, waiting while the queue is full (the learner's pace), and asking
@@ -248,12 +238,6 @@ impl RelaySender {
             }
         }
     }
-
-    /// Chunks the learner has taken from this sender's streams (those of a stream that failed
-    /// mid-way are not counted past its last reply).
-    pub fn sent(&self) -> u64 {
-        self.sent.load(Ordering::Relaxed)
-    }
 }
 
 /// Stream `rx` to the relay, one call per connection: a call that fails (the learner went
@@ -265,7 +249,6 @@ async fn pump(
     worker_id: Arc<AtomicU64>,
     tls: Option<TlsFiles>,
     max_message: usize,
-    sent: Arc<AtomicU64>,
 ) {
     // A chunk taken from `rx` before a call could start: it opens the next call.
     let mut first: Option<Bytes> = None;
@@ -310,17 +293,13 @@ async fn pump(
                     None => {
                         // The actor is done: end the stream and wait for the learner's reply.
                         drop(itx);
-                        if let Ok(Ok(r)) = call.await {
-                            sent.fetch_add(r.into_inner().accepted, Ordering::Relaxed);
-                        }
+                        let _ = call.await;
                         return;
                     }
                 },
                 done = &mut call => {
                     match done {
-                        Ok(Ok(r)) => {
-                            sent.fetch_add(r.into_inner().accepted, Ordering::Relaxed);
-                        }
+                        Ok(Ok(_)) => {}
                         Ok(Err(s)) => tracing::warn!("trajectory relay at {url}: {}: {}", s.code(), s.message()),
                         Err(e) => tracing::warn!("trajectory relay task: {e}"),
                     }
