@@ -332,37 +332,72 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
     let warn_bad = |e: &dyn std::fmt::Display, source: Source, n: u64| {
         tracing::warn!("dropped a bad chunk from {source:?} ({n} so far): {e}");
     };
-    while !stop.load(Ordering::SeqCst) && !sub.termination_requested() {
+    let mut relay_first = false;
+    'intake: while !stop.load(Ordering::SeqCst) && !sub.termination_requested() {
         let recv = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.recv").entered();
-        // Shared memory and the relay in turn: one chunk from each that has one, and a short
-        // wait on the relay (or the usual one on shared memory without it) when neither had.
+        // Shared memory and the relay in turn, one chunk per producer and round: up to one per
+        // shared-memory publisher (the subscriber goes round its actors) and one per open relay
+        // stream, so that every actor gets its share whichever way it sends (with one slot per
+        // source, two shm actors beside one remote actor had a quarter each and their deeper
+        // queues went stale). A short wait on the relay (or the usual one on shared memory
+        // without it) when neither had a chunk.
         let take = |bytes: &[u8], source: Source, intake: &mut Intake, batch: &mut Batch| {
             let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
             if let Err(e) = intake.take(bytes, source, version, batch) {
                 warn_bad(&e, source, intake.dropped_bad());
             }
         };
-        let wait = if relay_rx.is_some() { Duration::ZERO } else { Duration::from_millis(200) };
-        let shm = sub.recv_timeout(wait, |bytes| take(bytes, Source::Shm, &mut intake, &mut batch));
-        let mut got = match shm {
-            Ok(g) => g.is_some(),
-            // SIGTERM/SIGINT interrupt iceoryx2's wait: stop gracefully with a checkpoint.
-            Err(e) if sub.termination_requested() || e.to_string().contains("Interrupt") => {
-                tracing::info!("interrupted ({e}); stopping");
-                break;
+        let (shm_slots, relay_slots) = match (&relay_rx, &relay_stats) {
+            (Some(_), Some(st)) => {
+                (sub.number_of_publishers().max(1), (st.open.load(Ordering::Relaxed) as usize).max(1))
             }
-            Err(e) => return Err(e.into()),
+            _ => (1, 0),
         };
-        if let Some(rx) = relay_rx.as_mut() {
-            let next = match rx.try_recv() {
-                Ok(c) => Some(c),
-                Err(_) if got => None,
-                Err(_) => rt
-                    .block_on(async { tokio::time::timeout(Duration::from_millis(2), rx.recv()).await })
-                    .ok()
-                    .flatten(),
-            };
-            if let Some(c) = next {
+        let mut got = false;
+        let full = |batch: &Batch| batch.len() >= l.batch_size as usize;
+        // The source that goes first alternates by round: a round can fill the batch, and the
+        // second source would otherwise never get a turn.
+        let order = if relay_first { [Source::Relay, Source::Shm] } else { [Source::Shm, Source::Relay] };
+        relay_first = !relay_first;
+        for source in order {
+            match source {
+                Source::Shm => {
+                    for slot in 0..shm_slots {
+                        if full(&batch) {
+                            break;
+                        }
+                        let wait =
+                            if relay_rx.is_none() && slot == 0 { Duration::from_millis(200) } else { Duration::ZERO };
+                        match sub.recv_timeout(wait, |bytes| take(bytes, Source::Shm, &mut intake, &mut batch)) {
+                            Ok(Some(())) => got = true,
+                            Ok(None) => break,
+                            // SIGTERM/SIGINT interrupt iceoryx2's wait: stop gracefully with a checkpoint.
+                            Err(e) if sub.termination_requested() || e.to_string().contains("Interrupt") => {
+                                tracing::info!("interrupted ({e}); stopping");
+                                break 'intake;
+                            }
+                            Err(e) => return Err(e.into()),
+                        }
+                    }
+                }
+                Source::Relay => {
+                    let Some(rx) = relay_rx.as_mut() else { continue };
+                    for _ in 0..relay_slots {
+                        if full(&batch) {
+                            break;
+                        }
+                        let Ok(c) = rx.try_recv() else { break };
+                        let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
+                        intake.take_checked(&c, version, &mut batch);
+                        got = true;
+                    }
+                }
+            }
+        }
+        // Neither had a chunk: a short wait on the relay (shared memory is polled again after it).
+        if !got && let Some(rx) = relay_rx.as_mut() {
+            let next = rt.block_on(async { tokio::time::timeout(Duration::from_millis(2), rx.recv()).await });
+            if let Ok(Some(c)) = next {
                 let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
                 intake.take_checked(&c, version, &mut batch);
                 got = true;

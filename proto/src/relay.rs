@@ -63,6 +63,9 @@ pub struct RelayStats {
     pub refused: AtomicU64,
     /// Streams opened.
     pub streams: AtomicU64,
+    /// Streams open now (remote actors sending): the learner takes up to this many relay chunks
+    /// per round, as it takes one per shared-memory publisher, so each actor gets its share.
+    pub open: AtomicU64,
     /// Chunks that the decoder left at an address not 8-byte aligned, copied to one that is.
     pub realigned: AtomicU64,
 }
@@ -137,6 +140,22 @@ pub fn server_builder(layout: &ChunkLayout) -> tonic::transport::Server {
         .max_frame_size(RELAY_FRAME)
 }
 
+/// Counts a stream in [`RelayStats::open`] while it lives, whichever way its handler returns.
+struct OpenStream<'a>(&'a RelayStats);
+
+impl<'a> OpenStream<'a> {
+    fn new(stats: &'a RelayStats) -> Self {
+        stats.open.fetch_add(1, Ordering::Relaxed);
+        OpenStream(stats)
+    }
+}
+
+impl Drop for OpenStream<'_> {
+    fn drop(&mut self) {
+        self.0.open.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
 #[tonic::async_trait]
 impl v1::trajectory_relay_server::TrajectoryRelay for RelayService {
     async fn push_chunks(
@@ -145,6 +164,7 @@ impl v1::trajectory_relay_server::TrajectoryRelay for RelayService {
     ) -> Result<Response<v1::PushChunksReply>, Status> {
         crate::client::check_bearer(self.token.as_deref(), &req)?;
         self.stats.streams.fetch_add(1, Ordering::Relaxed);
+        let _open = OpenStream::new(&self.stats);
         let mut stream = req.into_inner();
         let mut accepted = 0u64;
         while let Some(m) = stream.message().await? {

@@ -132,6 +132,8 @@ fn a_learner_that_stops_reading_holds_its_actor_back() {
     // and HTTP/2's windows: far fewer than 40.
     assert!(held < 20, "{held} of 40 chunks left the actor while the learner read none");
     assert!(stats.chunks.load(Ordering::Relaxed) <= 3, "{:?}", stats);
+    // One stream is open: the learner's loop gives the relay one slot per open stream.
+    assert_eq!(stats.open.load(Ordering::Relaxed), 1, "{stats:?}");
     let expect = Expectation { run_id_hash: RUN, obs_dim: 30 };
     for seq in 0..40 {
         let c = server_rt
@@ -143,4 +145,11 @@ fn a_learner_that_stops_reading_holds_its_actor_back() {
     let sender = t.join().unwrap();
     assert_eq!(queued.load(Ordering::SeqCst), 40);
     drop(sender);
+    // The actor gone, its stream ends and is no longer counted as open.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while stats.open.load(Ordering::Relaxed) != 0 {
+        assert!(std::time::Instant::now() < deadline, "the stream still counts as open: {stats:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(stats.streams.load(Ordering::Relaxed), 1);
 }
