@@ -9,7 +9,10 @@
 # that already holds metrics.csv is refused, so pick a new name or remove it), TPSP_CONFIG
 # (a file in deploy/configs/, default compose_smoke.toml), TPSP_PORT (host port published for
 # `coordinator stats --addr http://127.0.0.1:50071`, default 50071
-# so that it does not clash with a local `coordinator up` on 50061; bound to 127.0.0.1).
+# so that it does not clash with a local `coordinator up` on 50061; bound to 127.0.0.1),
+# TPSP_IMAGE (default tpsp:local), TPSP_RUNS (the host folder mounted at /runs, default the
+# repository's runs/), TPSP_CONFIGS (the host folder mounted at /configs, default
+# deploy/configs/).
 #
 # Shared memory: the learner and the actors exchange trajectory chunks over iceoryx2, which
 # needs two things shared between their containers:
@@ -25,16 +28,16 @@
 # (tpsp.v1.TrajectoryRelay, `learner.relay_addr`, port 50063) over gRPC
 # (`actor run --transport grpc`). The learner takes chunks from both at once.
 #
-# Known behaviour at the end of a run (coordinator/src/main.rs, --serve-only; see
-# deploy/README.md): when run.env_steps is reached the coordinator closes its listener at once,
-# so workers that miss the stop in their next heartbeat exit with "connection refused" and are
-# restarted (they then fail to connect for 60 s, and again); and it waits for the perturber's
-# open WatchPolicy stream before it writes plots and runs the evaluation. `down` stops the
-# workers first, which lets the coordinator finish; so: wait for "step budget reached", then
-# `down`.
+# The end of a run (coordinator/src/main.rs, --serve-only): when run.env_steps is reached the
+# coordinator answers every heartbeat with `stop` and waits (up to 30 s) for the workers to
+# leave; each worker then writes what it owns (the learner its last checkpoint) and exits 0,
+# so `restart: on-failure` leaves it stopped. The coordinator then runs the held-out evaluation,
+# writes its plots and exits 0: the whole project ends by itself, every container exited 0.
+# tests/tests/compose.rs checks this, and that a remote actor killed mid-run is restarted and
+# rejoins. `down -v` removes the containers, the network and the iox2 volume.
 
 x-worker: &worker
-  image: tpsp:local
+  image: "${TPSP_IMAGE:-tpsp:local}"
   init: true
   restart: on-failure
   # SIGINT (the image's STOPSIGNAL) lets the learner write its last checkpoint.
@@ -49,7 +52,7 @@ x-worker: &worker
 
 services:
   coordinator:
-    image: tpsp:local
+    image: "${TPSP_IMAGE:-tpsp:local}"
     init: true
     # A restarted coordinator would find metrics.csv in its run directory and refuse to start
     # (it holds the run's state in memory; `--resume` is the way to continue), so compose does
@@ -70,8 +73,8 @@ services:
       - --run-dir
       - /runs/${TPSP_RUN:-compose_smoke}
     volumes:
-      - ./configs:/configs:ro
-      - ../runs:/runs
+      - ${TPSP_CONFIGS:-./configs}:/configs:ro
+      - ${TPSP_RUNS:-../runs}:/runs
     ports:
       - "127.0.0.1:${TPSP_PORT:-50071}:50061"
     networks: [tpsp]
@@ -101,7 +104,7 @@ services:
       - --relay-advertise
       - http://learner:50063
     volumes:
-      - ../runs:/runs
+      - ${TPSP_RUNS:-../runs}:/runs
       - iox2:/tmp/iceoryx2
     # gRPC health (grpc.health.v1) through the image's own binary: the image has no shell.
     healthcheck:
@@ -127,7 +130,7 @@ services:
       - --run-dir
       - /runs/${TPSP_RUN:-compose_smoke}
     volumes:
-      - ../runs:/runs
+      - ${TPSP_RUNS:-../runs}:/runs
     # gRPC health (grpc.health.v1) through the image's own binary: the image has no shell.
     healthcheck:
       test: ["CMD", "coordinator", "health", "--addr", "http://127.0.0.1:50062"]

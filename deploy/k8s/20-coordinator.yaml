@@ -1,26 +1,24 @@
 # The coordinator serves only (`up --serve-only`): it spawns nothing and admits the workers that
-# the Deployments below start. One replica; Recreate, because a second coordinator on the same
-# run directory would be a second run.
-#
-# Finite runs: when run.env_steps is reached the coordinator evaluates and exits 0, and a
-# Deployment restarts it; the restarted one finds metrics.csv and refuses to start ("already
-# holds a run"), i.e. CrashLoopBackOff. Scale the namespace's Deployments to 0 (or delete the
-# namespace) once `kubectl -n tpsp logs deploy/tpsp-coordinator` shows "finished".
-apiVersion: apps/v1
-kind: Deployment
+# the Jobs below start. Every role is a Job, since a run is finite: when run.env_steps is
+# reached the coordinator tells every worker `stop`, waits for them to leave (up to 30 s),
+# evaluates and exits 0, and each Job completes (a Deployment would restart it, and the restarted
+# coordinator would refuse the run directory: a crash loop). The Service selects the Job's pod
+# by its label.
+apiVersion: batch/v1
+kind: Job
 metadata:
   name: tpsp-coordinator
   namespace: tpsp
   labels: {app.kubernetes.io/name: tpsp-coordinator, app.kubernetes.io/part-of: tpsp}
 spec:
-  replicas: 1
-  strategy: {type: Recreate}
-  selector:
-    matchLabels: {app.kubernetes.io/name: tpsp-coordinator}
+  # A failed coordinator is not retried: a new one would find metrics.csv and refuse the run
+  # directory; continue it by hand with `coordinator up --resume` (see deploy/README.md).
+  backoffLimit: 0
   template:
     metadata:
       labels: {app.kubernetes.io/name: tpsp-coordinator, app.kubernetes.io/part-of: tpsp}
     spec:
+      restartPolicy: Never
       # Stopping: the coordinator stops gracefully (final metrics row and plots; no
       # evaluation after an interrupt) on
       # SIGINT, the image's STOPSIGNAL, which containerd and CRI-O send. With a shared process

@@ -1,20 +1,21 @@
 # The perturber (G_φ): gRPC only, no shared memory. It advertises the Service name, which the
 # coordinator hands to every actor in its heartbeats.
-apiVersion: apps/v1
-kind: Deployment
+apiVersion: batch/v1
+kind: Job
 metadata:
   name: tpsp-perturber
   namespace: tpsp
   labels: {app.kubernetes.io/name: tpsp-perturber, app.kubernetes.io/part-of: tpsp}
 spec:
-  replicas: 1
-  strategy: {type: Recreate}
-  selector:
-    matchLabels: {app.kubernetes.io/name: tpsp-perturber}
+  # A finite run: the Job completes when every container of its pod has exited 0 (they do
+  # when the coordinator says `stop` at run.env_steps); a container that fails is restarted in
+  # place (restartPolicy OnFailure), so the pod and its shared memory survive it.
+  backoffLimit: 100
   template:
     metadata:
       labels: {app.kubernetes.io/name: tpsp-perturber, app.kubernetes.io/part-of: tpsp}
     spec:
+      restartPolicy: OnFailure
       # The perturber installs no signal handler; as PID 1 it would ignore SIGINT/SIGTERM until
       # the grace period ends. With a shared process namespace the pause container is PID 1.
       shareProcessNamespace: true

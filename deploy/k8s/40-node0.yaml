@@ -4,28 +4,29 @@
 # trajectory relay (tpsp.v1.TrajectoryRelay, port 50063, Service tpsp-learner-relay at the end of
 # this file) for node 1's actors. Label the node first:
 #   kubectl label node <node-0> tpsp.io/node=0
-# The coordinator and the perturber (their own Deployments) are placed on this node too.
+# The coordinator and the perturber (their own Jobs) are placed on this node too.
 #
 # What the image does today: actors and the learner run on CPU (candle's `cuda` feature is not
 # built), so `nvidia.com/gpu: 1` only reserves a GPU per actor for the planned CUDA build;
-# remove the limits to run on a CPU-only cluster. Kubelet restarts a container that exits, with
-# backoff, inside the same pod, so shared memory survives a worker restart.
-apiVersion: apps/v1
-kind: Deployment
+# remove the limits to run on a CPU-only cluster. Kubelet restarts a container that fails, with
+# backoff, inside the same pod (restartPolicy OnFailure), so shared memory survives a worker
+# restart; one pod only (a Job's parallelism is 1 unless set).
+apiVersion: batch/v1
+kind: Job
 metadata:
   name: tpsp-node0
   namespace: tpsp
   labels: {app.kubernetes.io/name: tpsp-node0, app.kubernetes.io/part-of: tpsp}
 spec:
-  replicas: 1
-  # Never two pods of one node at once: they would share neither memory nor actor ids.
-  strategy: {type: Recreate}
-  selector:
-    matchLabels: {app.kubernetes.io/name: tpsp-node0}
+  # A finite run: the Job completes when every container of its pod has exited 0 (they do
+  # when the coordinator says `stop` at run.env_steps); a container that fails is restarted in
+  # place (restartPolicy OnFailure), so the pod and its shared memory survive it.
+  backoffLimit: 100
   template:
     metadata:
       labels: {app.kubernetes.io/name: tpsp-node0, app.kubernetes.io/part-of: tpsp}
     spec:
+      restartPolicy: OnFailure
       nodeSelector: {tpsp.io/node: "0"}
       terminationGracePeriodSeconds: 60
       containers:

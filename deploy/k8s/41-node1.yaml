@@ -5,23 +5,24 @@
 # the learner's trajectory relay (tpsp.v1.TrajectoryRelay; Service tpsp-learner-relay in
 # 40-node0.yaml), whose address the coordinator hands it in its heartbeats
 # (`actor run --transport grpc`). The cluster_16gpu preset's batch of 204,800 steps assumes 16
-# actors; scaled to 0, the learner waits for twice as many chunks from node 0 per update.
-apiVersion: apps/v1
-kind: Deployment
+# actors; without this Job, the learner waits for twice as many chunks from node 0 per update.
+# One pod (a Job's parallelism is 1 unless set): two would share actor ids.
+apiVersion: batch/v1
+kind: Job
 metadata:
   name: tpsp-node1
   namespace: tpsp
   labels: {app.kubernetes.io/name: tpsp-node1, app.kubernetes.io/part-of: tpsp}
 spec:
-  replicas: 1
-  # Never two pods of one node at once: they would share neither memory nor actor ids.
-  strategy: {type: Recreate}
-  selector:
-    matchLabels: {app.kubernetes.io/name: tpsp-node1}
+  # A finite run: the Job completes when every container of its pod has exited 0 (they do
+  # when the coordinator says `stop` at run.env_steps); a container that fails is restarted in
+  # place (restartPolicy OnFailure), so the pod and its shared memory survive it.
+  backoffLimit: 100
   template:
     metadata:
       labels: {app.kubernetes.io/name: tpsp-node1, app.kubernetes.io/part-of: tpsp}
     spec:
+      restartPolicy: OnFailure
       nodeSelector: {tpsp.io/node: "1"}
       terminationGracePeriodSeconds: 60
       containers:
