@@ -339,13 +339,16 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         // shared-memory publisher (the subscriber goes round its actors) and one per open relay
         // stream, so that every actor gets its share whichever way it sends (with one slot per
         // source, two shm actors beside one remote actor had a quarter each and their deeper
-        // queues went stale). A short wait on the relay (or the usual one on shared memory
-        // without it) when neither had a chunk.
+        // queues went stale).
         let take = |bytes: &[u8], source: Source, intake: &mut Intake, batch: &mut Batch| {
             let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
             if let Err(e) = intake.take(bytes, source, version, batch) {
                 warn_bad(&e, source, intake.dropped_bad());
             }
+        };
+        let take_relayed = |c: &tpsp_proto::relay::CheckedChunk, intake: &mut Intake, batch: &mut Batch| {
+            let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
+            intake.take_checked(c, version, batch);
         };
         let (shm_slots, relay_slots) = match (&relay_rx, &relay_stats) {
             (Some(_), Some(st)) => {
@@ -387,8 +390,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
                             break;
                         }
                         let Ok(c) = rx.try_recv() else { break };
-                        let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
-                        intake.take_checked(&c, version, &mut batch);
+                        take_relayed(&c, &mut intake, &mut batch);
                         got = true;
                     }
                 }
@@ -398,8 +400,7 @@ fn run(args: Args, phases: &telemetry::PhaseTimes) -> Result<()> {
         if !got && let Some(rx) = relay_rx.as_mut() {
             let next = rt.block_on(async { tokio::time::timeout(Duration::from_millis(2), rx.recv()).await });
             if let Ok(Some(c)) = next {
-                let _ingest = tracing::info_span!(target: telemetry::PHASE_TARGET, "learner.ingest").entered();
-                intake.take_checked(&c, version, &mut batch);
+                take_relayed(&c, &mut intake, &mut batch);
                 got = true;
             }
         }
