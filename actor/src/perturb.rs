@@ -3,6 +3,7 @@
 //! coordinator's heartbeats, so a restarted perturber is found again. While there is no
 //! perturber, or it fails, scenes run as drawn and the actor says so (at most every 10 s).
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tpsp_proto::client::{PerturberClient, connect_perturber};
@@ -12,7 +13,8 @@ use tpsp_proto::v1;
 #[derive(Clone)]
 pub struct PerturberLink {
     addr: Arc<Mutex<String>>,
-    worker_id: u64,
+    /// The actor's worker id, as its session holds it (it changes when the actor joins again).
+    worker_id: Arc<AtomicU64>,
     client: Option<(String, PerturberClient)>,
     last_warning: Option<Instant>,
     /// Scene assignments that ran unperturbed because the perturber was unavailable.
@@ -23,13 +25,17 @@ pub struct PerturberLink {
 
 impl std::fmt::Debug for PerturberLink {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("PerturberLink").field("worker_id", &self.worker_id).finish_non_exhaustive()
+        f.debug_struct("PerturberLink").field("worker_id", &self.worker_id()).finish_non_exhaustive()
     }
 }
 
 impl PerturberLink {
-    pub fn new(addr: Arc<Mutex<String>>, worker_id: u64) -> PerturberLink {
+    pub fn new(addr: Arc<Mutex<String>>, worker_id: Arc<AtomicU64>) -> PerturberLink {
         PerturberLink { addr, worker_id, client: None, last_warning: None, unperturbed: 0, reports_lost: 0 }
+    }
+
+    fn worker_id(&self) -> u64 {
+        self.worker_id.load(Ordering::SeqCst)
     }
 
     fn warn(&mut self, msg: std::fmt::Arguments<'_>) {
@@ -65,7 +71,7 @@ impl PerturberLink {
         policy_version: u64,
         scenes: &[v1::SceneAssignment],
     ) -> Option<Vec<v1::PerturbItem>> {
-        let worker_id = self.worker_id;
+        let worker_id = self.worker_id();
         let req = v1::PerturbRequest { worker_id, policy_version, scenes: scenes.to_vec() };
         let result = match self.client().await {
             Some(c) => c.perturb(req).await,
@@ -95,7 +101,7 @@ impl PerturberLink {
     /// learns from the next ones).
     pub async fn report(&mut self, reports: Vec<v1::ThreatReport>) {
         let n = reports.len() as u64;
-        let req = v1::ReportThreatRequest { worker_id: self.worker_id, reports };
+        let req = v1::ReportThreatRequest { worker_id: self.worker_id(), reports };
         let result = match self.client().await {
             Some(c) => c.report_threat(req).await,
             None => {

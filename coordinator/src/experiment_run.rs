@@ -1,12 +1,12 @@
 //! `coordinator experiment`: run the ablation grid's cells as `coordinator up` and
 //! `actor bench` processes, then write `summary.md` and `fig3.png` (see
-//! [`tpsp_coordinator::experiment`]).
+//! [`crate::experiment`]).
 
+use crate::experiment::{self, CellResult, CurvePoint, curve, trailing_mean};
+use crate::plot::{Panel, Series, overlay};
 use anyhow::{Context, Result, bail};
 use std::path::Path;
 use std::time::Instant;
-use tpsp_coordinator::experiment::{self, CellResult, CurvePoint, curve, trailing_mean};
-use tpsp_coordinator::plot::{Panel, Series, overlay};
 use tpsp_proto::config::RunConfig;
 
 /// A config file layered over the built-in defaults, with `--set` overrides.
@@ -142,7 +142,13 @@ pub fn experiment(
         }
         let cfg = load_config(&cell.path, sets)?;
         println!("{tag}: benchmarking v{} ({:.0} s of training)", latest.trim(), t0.elapsed().as_secs_f64());
-        crate::run_bench(&kept, &cfg, Path::new(tpsp_sim::source::STAGE2_FILE), tpsp_sim::source::STAGE_SCENES, &dir)?;
+        crate::up::run_bench(
+            &kept,
+            &cfg,
+            Path::new(tpsp_sim::source::STAGE2_FILE),
+            tpsp_sim::source::STAGE_SCENES,
+            &dir,
+        )?;
         select_and_bench(&tag, &dir)?;
         let secs = t0.elapsed().as_secs_f64();
         std::fs::write(dir.join("cell.json"), format!("{{\"seconds\": {secs:.1}, \"env_steps\": {budget}}}\n"))?;
@@ -160,8 +166,8 @@ pub fn experiment(
 
 /// The env steps of the last row of a run's `metrics.csv` (0 when it has none).
 fn trained_env_steps(metrics: &Path) -> u64 {
-    let at = tpsp_coordinator::rundir::METRICS_COLUMNS.iter().position(|c| *c == "env_steps");
-    tpsp_coordinator::rundir::RunDir::read_metrics(metrics)
+    let at = crate::rundir::METRICS_COLUMNS.iter().position(|c| *c == "env_steps");
+    crate::rundir::RunDir::read_metrics(metrics)
         .ok()
         .and_then(|rows| rows.iter().rev().find_map(|r| r.get(at?).copied().flatten()))
         .map_or(0, |v| v as u64)
@@ -183,7 +189,7 @@ fn select_and_bench(tag: &str, dir: &Path) -> Result<()> {
     let kept = sel.join("policy-selected.safetensors");
     std::fs::copy(run.join(format!("checkpoints/policy-v{v}.safetensors")), &kept)?;
     println!("{tag}: benchmarking the selected v{v}");
-    crate::run_bench(&kept, &cfg, Path::new(tpsp_sim::source::STAGE2_FILE), tpsp_sim::source::STAGE_SCENES, &sel)
+    crate::up::run_bench(&kept, &cfg, Path::new(tpsp_sim::source::STAGE2_FILE), tpsp_sim::source::STAGE_SCENES, &sel)
 }
 
 /// The grid's outputs from the finished cells: `summary.md`, `fig3.png` and the scene renders
@@ -249,7 +255,7 @@ fn scene_renders(cells: &[experiment::Cell], out: &Path) -> Result<()> {
          | render | scene | Δξ in B | stored at | policy | ξ original | ξ perturbed | Δξ greedy | original | perturbed |\n\
          |---|---|---|---|---|---|---|---|---|---|\n"
     );
-    let actor = tpsp_coordinator::supervisor::sibling_binary("actor");
+    let actor = crate::supervisor::sibling_binary("actor");
     for (k, e) in picked.iter().enumerate() {
         let Some(&v) = kept.iter().rev().find(|&&v| v <= e.version).or(kept.first()) else {
             bail!("no checkpoints in {}", run.join("checkpoints").display());
@@ -305,7 +311,7 @@ fn results(cells: &[experiment::Cell], out: &Path) -> Result<Vec<CellResult>> {
         let dir = c.dir(out);
         let Ok(text) = std::fs::read_to_string(dir.join("bench.json")) else { continue };
         let bench = serde_json::from_str(&text).with_context(|| format!("{}/bench.json", dir.display()))?;
-        let metrics = tpsp_coordinator::rundir::RunDir::read_metrics(&dir.join("metrics.csv"))
+        let metrics = crate::rundir::RunDir::read_metrics(&dir.join("metrics.csv"))
             .with_context(|| format!("{}/metrics.csv", dir.display()))?;
         let selected = match std::fs::read_to_string(dir.join("selected/bench.json")) {
             Ok(t) => Some(serde_json::from_str(&t).with_context(|| format!("{}/selected/bench.json", dir.display()))?),

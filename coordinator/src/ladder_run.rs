@@ -1,14 +1,14 @@
 //! The process side of `coordinator ladder` (the rungs and pass lines are in
-//! [`tpsp_coordinator::ladder`]): each rung is a `coordinator up` child with its own run
+//! [`crate::ladder`]): each rung is a `coordinator up` child with its own run
 //! directory under the ladder's, its output in `<rung>.log`; finished rungs (their
 //! `eval/final.json` exists) are judged again without retraining, so an interrupted ladder
 //! resumes where it stopped.
 
+use crate::ladder::{Rung, judge, rungs};
+use crate::supervisor::sibling_binary;
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-use tpsp_coordinator::ladder::{Rung, judge, rungs};
-use tpsp_coordinator::supervisor::sibling_binary;
 
 /// The config every rung layers its scenes and budget over.
 const VANILLA_CONFIG: &str = include_str!("../../configs/vanilla_ppo.toml");

@@ -9,16 +9,21 @@
 
 pub mod buffer;
 pub mod certs;
+pub mod cli;
 pub mod experiment;
+mod experiment_run;
 pub mod gate;
 pub mod http;
 pub mod ladder;
+mod ladder_run;
 pub mod limits;
 pub mod plot;
 pub mod rundir;
 pub mod select;
+mod select_run;
 pub mod server;
 pub mod service;
 pub mod state;
 pub mod status;
 pub mod supervisor;
+pub mod up;

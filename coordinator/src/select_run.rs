@@ -1,12 +1,12 @@
 //! The selection step of `coordinator up` and `coordinator select`: validate some of a run's
 //! checkpoints with `actor eval` and name the selected one (the rule is in
-//! [`tpsp_coordinator::select`]). Resumable: a candidate whose validation report is already in
+//! [`crate::select`]). Resumable: a candidate whose validation report is already in
 //! `eval/select/` with the same scenes and episode count is not evaluated again.
 
+use crate::select::{self, Candidate, EvalJson, Selection};
 use anyhow::{Context, Result, bail};
 use std::path::Path;
 use std::time::Instant;
-use tpsp_coordinator::select::{self, Candidate, EvalJson, Selection};
 use tpsp_proto::config::RunConfig;
 
 /// The policy versions kept in `dir` (`policy-vN.safetensors`).
@@ -59,7 +59,7 @@ pub fn select(root: &Path, cfg: &RunConfig) -> Result<Option<u64>> {
         r.select_episodes
     );
     let t0 = Instant::now();
-    let sim = crate::EvalSim::of(cfg);
+    let sim = crate::up::EvalSim::of(cfg);
     let mut done: Vec<Candidate> = Vec::new();
     for (i, &v) in cands.iter().enumerate() {
         let file = dir.join(format!("v{v}.json"));
@@ -67,7 +67,7 @@ pub fn select(root: &Path, cfg: &RunConfig) -> Result<Option<u64>> {
             Some(rep) => rep,
             None => {
                 let policy = ckpt.join(format!("policy-v{v}.safetensors"));
-                crate::run_eval(&policy, &r.select_scenes, r.select_episodes as usize, &file, None, &sim, true)?;
+                crate::up::run_eval(&policy, &r.select_scenes, r.select_episodes as usize, &file, None, &sim, true)?;
                 reusable(&file, &r.select_scenes, r.select_episodes)
                     .with_context(|| format!("{} does not hold the validation it was asked for", file.display()))?
             }

@@ -14,6 +14,8 @@
 //! - [`update`]: the REINFORCE trainer [`Reinforce`] on Δξ, and [`buffer_candidates`];
 //!   [`checkpoint`]: its safetensors checkpoints.
 //! - [`mode`]: [`Mode`] (`tpsp`, `tpsp_no_pa`, `random`) and the high-level [`Proposer`].
+//! - [`worker`]: the `perturber` process: its session with the coordinator, the server, the
+//!   outcomes of the reports.
 //!
 //! ```
 //! use candle_core::Device;
@@ -47,6 +49,7 @@ pub mod service;
 #[cfg(test)]
 pub(crate) mod testutil;
 pub mod update;
+pub mod worker;
 
 pub use batch::FeatureBatch;
 pub use checkpoint::CHECKPOINT_FORMAT;

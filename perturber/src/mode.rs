@@ -24,39 +24,9 @@ use crate::select::random_k;
 use crate::update::{Reinforce, ReinforceConfig, UpdateStats};
 use crate::{PerturberError, Result};
 
-/// Which perturber runs (ARCHITECTURE §7, ablations).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Mode {
-    /// The full method.
-    #[default]
-    Tpsp,
-    /// G_φ without the policy feature.
-    TpspNoPa,
-    /// Random objects and random bounded z; no network, no update.
-    Random,
-}
-
-impl Mode {
-    /// Does this mode run G_φ?
-    pub fn uses_network(self) -> bool {
-        !matches!(self, Mode::Random)
-    }
-
-    /// Does this mode read z_π̄?
-    pub fn uses_policy(self) -> bool {
-        matches!(self, Mode::Tpsp)
-    }
-
-    /// The config name (`tpsp`, `tpsp_no_pa`, `random`).
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Mode::Tpsp => "tpsp",
-            Mode::TpspNoPa => "tpsp_no_pa",
-            Mode::Random => "random",
-        }
-    }
-}
+/// Which perturber runs: the run config's `perturber.mode`, one enum for the config, the
+/// service and the core.
+pub use tpsp_proto::config::PerturberMode as Mode;
 
 /// The perturber core's configuration.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]

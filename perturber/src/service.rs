@@ -187,12 +187,7 @@ pub struct PerturberCore {
 /// The perturber core's config from the run config.
 pub fn perturber_config(cfg: &RunConfig) -> Result<PerturberConfig, String> {
     let p = &cfg.perturber;
-    let mode = match p.mode.as_str() {
-        "tpsp" => Mode::Tpsp,
-        "tpsp_no_pa" => Mode::TpspNoPa,
-        "random" => Mode::Random,
-        m => return Err(format!("perturber.mode: unknown mode {m:?}")),
-    };
+    let mode = p.mode_kind()?;
     let train = ReinforceConfig {
         lr: p.lr,
         entropy_coef: p.ent_coef,

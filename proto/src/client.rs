@@ -73,37 +73,6 @@ pub async fn connect_perturber(url: &str) -> Result<PerturberClient, ClientError
     Ok(v1::perturber_client::PerturberClient::with_interceptor(ch, Auth::from_env()).max_decoding_message_size(8 << 20))
 }
 
-/// One heartbeat as the worker whose id `id` holds. When the coordinator no longer knows it
-/// (its lease lapsed, or the coordinator restarted) the worker joins again with `rejoin` (its
-/// role, name and address) and `id` takes the new id. The reply, or `None` after a re-join or a
-/// failure (both logged).
-pub async fn heartbeat_or_rejoin(
-    client: &mut CoordinatorClient,
-    id: &std::sync::atomic::AtomicU64,
-    rejoin: &v1::JoinRequest,
-) -> Option<v1::HeartbeatReply> {
-    use std::sync::atomic::Ordering;
-    let worker_id = id.load(Ordering::SeqCst);
-    match client.heartbeat(v1::HeartbeatRequest { worker_id }).await {
-        Ok(r) => Some(r.into_inner()),
-        Err(e) if e.code() == tonic::Code::NotFound => {
-            match client.join(rejoin.clone()).await {
-                Ok(j) => {
-                    let new = j.into_inner().worker_id;
-                    id.store(new, Ordering::SeqCst);
-                    tracing::warn!(worker_id = new, "lease lapsed; joined again");
-                }
-                Err(e) => tracing::warn!("joining again: {e}"),
-            }
-            None
-        }
-        Err(e) => {
-            tracing::warn!("heartbeat: {e}");
-            None
-        }
-    }
-}
-
 /// A client error.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {

@@ -77,6 +77,48 @@ pub struct ActorSection {
 /// The chunk transports of `actor.transport`.
 pub const TRANSPORTS: &[&str] = &["shm", "grpc", "auto"];
 
+/// How an actor's chunks reach the learner (`actor.transport`, `actor --transport`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Transport {
+    /// iceoryx2 shared memory (the learner's host only).
+    Shm,
+    /// The learner's trajectory relay over gRPC.
+    Grpc,
+    /// Shared memory when the learner subscribes within a few seconds, the relay otherwise.
+    Auto,
+}
+
+impl Transport {
+    /// The config name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Transport::Shm => "shm",
+            Transport::Grpc => "grpc",
+            Transport::Auto => "auto",
+        }
+    }
+}
+
+impl std::str::FromStr for Transport {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Transport, String> {
+        match s {
+            "shm" => Ok(Transport::Shm),
+            "grpc" => Ok(Transport::Grpc),
+            "auto" => Ok(Transport::Auto),
+            _ => Err(format!("must be one of {}, got {s:?}", TRANSPORTS.join(" | "))),
+        }
+    }
+}
+
+impl ActorSection {
+    /// `transport` as its enum (a validated config's always parses).
+    pub fn transport_kind(&self) -> Result<Transport, String> {
+        self.transport.parse().map_err(|e| format!("actor.transport {e}"))
+    }
+}
+
 impl Default for ActorSection {
     fn default() -> Self {
         ActorSection {
@@ -136,8 +178,6 @@ pub struct LearnerSection {
     /// Start a fresh run from this policy snapshot's weights instead of a random init
     /// (default empty: random init from the run seed).
     pub init_policy: String,
-    /// Learner compute threads (default 2).
-    pub threads: u32,
     /// π_θ's actor head is factored into 13 steering and 7 acceleration logits (default false:
     /// one logit per each of the 91 joint actions; see `PolicyConfig::factored_actions`).
     pub factored_actions: bool,
@@ -170,7 +210,6 @@ impl Default for LearnerSection {
             checkpoint_every: 10,
             frozen: false,
             init_policy: String::new(),
-            threads: 2,
             steer_prior_rad: 0.0,
             factored_actions: false,
             relay_addr: String::new(),
@@ -247,8 +286,6 @@ pub struct PerturberSection {
     pub lambda_end: f32,
     /// Checkpoint G_φ every N updates (default 10).
     pub checkpoint_every: u64,
-    /// Perturber compute threads (default 1).
-    pub threads: u32,
     /// Per-dimension bounds z_max (defaults of ARCHITECTURE §3).
     pub z_max: tpsp_sim::ZMax,
     /// Threat weights and scales for ξ (defaults of ARCHITECTURE §5).
@@ -270,7 +307,6 @@ impl Default for PerturberSection {
             lambda_start: 0.2,
             lambda_end: 1.0,
             checkpoint_every: 10,
-            threads: 1,
             z_max: tpsp_sim::ZMax::default(),
             threat: tpsp_sim::threat::ThreatConfig::default(),
         }
@@ -279,6 +315,60 @@ impl Default for PerturberSection {
 
 /// The perturber modes.
 pub const PERTURBER_MODES: &[&str] = &["tpsp", "tpsp_no_pa", "random"];
+
+/// Which perturber runs (`perturber.mode`; paper "Ablation").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PerturberMode {
+    /// The full method.
+    #[default]
+    Tpsp,
+    /// G_φ without the policy feature.
+    TpspNoPa,
+    /// Random objects and random bounded z; no network, no update.
+    Random,
+}
+
+impl PerturberMode {
+    /// Does this mode run G_φ?
+    pub fn uses_network(self) -> bool {
+        !matches!(self, PerturberMode::Random)
+    }
+
+    /// Does this mode read z_π̄?
+    pub fn uses_policy(self) -> bool {
+        matches!(self, PerturberMode::Tpsp)
+    }
+
+    /// The config name (`tpsp`, `tpsp_no_pa`, `random`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PerturberMode::Tpsp => "tpsp",
+            PerturberMode::TpspNoPa => "tpsp_no_pa",
+            PerturberMode::Random => "random",
+        }
+    }
+}
+
+impl std::str::FromStr for PerturberMode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<PerturberMode, String> {
+        match s {
+            "tpsp" => Ok(PerturberMode::Tpsp),
+            "tpsp_no_pa" => Ok(PerturberMode::TpspNoPa),
+            "random" => Ok(PerturberMode::Random),
+            _ => Err(format!("must be one of {}, got {s:?}", PERTURBER_MODES.join(" | "))),
+        }
+    }
+}
+
+impl PerturberSection {
+    /// `mode` as its enum (a validated config's always parses).
+    pub fn mode_kind(&self) -> Result<PerturberMode, String> {
+        self.mode.parse().map_err(|e| format!("perturber.mode {e}"))
+    }
+}
 
 /// The most episodes the schedule gate's window may hold ([`BufferSection::gate_window`]).
 pub const MAX_GATE_WINDOW: u32 = 100_000;
@@ -578,8 +668,8 @@ impl RunConfig {
         if a.sim_threads == 0 || a.scene_prefetch == 0 {
             e.push("actor.sim_threads and actor.scene_prefetch must be ≥ 1".into());
         }
-        if !TRANSPORTS.contains(&a.transport.as_str()) {
-            e.push(format!("actor.transport must be one of {}, got {:?}", TRANSPORTS.join(" | "), a.transport));
+        if let Err(m) = a.transport_kind() {
+            e.push(m);
         }
         let l = &self.learner;
         if !l.relay_addr.is_empty() && l.relay_addr.parse::<std::net::SocketAddr>().is_err() {
@@ -611,9 +701,6 @@ impl RunConfig {
                 e.push(format!("{k} must be ≥ 0, got {v}"));
             }
         }
-        if l.threads == 0 {
-            e.push("learner.threads must be ≥ 1".into());
-        }
         if !(l.steer_prior_rad >= 0.0 && l.steer_prior_rad.is_finite()) {
             e.push(format!("learner.steer_prior_rad must be ≥ 0 (0 = off), got {}", l.steer_prior_rad));
         }
@@ -631,8 +718,8 @@ impl RunConfig {
             e.push(format!("coordinator.lease_ms must be ≥ 500, got {}", self.coordinator.lease_ms));
         }
         let p = &self.perturber;
-        if !PERTURBER_MODES.contains(&p.mode.as_str()) {
-            e.push(format!("perturber.mode must be one of {PERTURBER_MODES:?}, got {:?}", p.mode));
+        if let Err(m) = p.mode_kind() {
+            e.push(m);
         }
         if p.addr.parse::<std::net::SocketAddr>().is_err() {
             e.push(format!("perturber.addr must be host:port, got {:?}", p.addr));
@@ -658,9 +745,6 @@ impl RunConfig {
         }
         if p.lambda_start > 1.0 || p.lambda_end > 1.0 {
             e.push("perturber.lambda_start and perturber.lambda_end must be ≤ 1 (λ scales z_max)".into());
-        }
-        if p.threads == 0 {
-            e.push("perturber.threads must be ≥ 1".into());
         }
         if let Err(s) = p.z_max.validate() {
             e.push(format!("perturber.{s}"));

@@ -7,6 +7,7 @@
 //! - [`relay`]: the same chunk bytes over gRPC (`tpsp.v1.TrajectoryRelay`), for actors on other hosts.
 //! - [`convert`]: checked conversions from protobuf messages into domain types, whose errors become
 //!   `INVALID_ARGUMENT`.
+//! - [`session`]: the worker session every role holds: join, heartbeats, re-join, stop.
 //! - [`tls`]: optional TLS and mutual TLS for every gRPC link, set from the environment.
 //! - [`size_limit`]: RESOURCE_EXHAUSTED (not tonic's OUT_OF_RANGE) for a request over a server's size limit.
 #![forbid(unsafe_code)]
@@ -17,6 +18,7 @@ pub mod config;
 pub mod convert;
 pub mod lifetime;
 pub mod relay;
+pub mod session;
 pub mod shm;
 pub mod size_limit;
 pub mod telemetry;
