@@ -13,20 +13,27 @@ pub fn bin_dir() -> PathBuf {
     DIR.get_or_init(|| {
         let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let status = std::process::Command::new(cargo)
+        let mut cmd = std::process::Command::new(cargo);
+        // The variables cargo sets for this test process (CARGO_MANIFEST_DIR=…/tests,
+        // CARGO_PKG_NAME=tpsp-tests, …) are not the outer build's: build scripts that declare
+        // `rerun-if-env-changed` on them (ring's does) would run again, and ring, rustls, tonic
+        // and every role be rebuilt, once here and once more by the next `cargo test`.
+        for (k, _) in std::env::vars_os() {
+            let k = k.to_string_lossy();
+            let set_for_tests =
+                ["CARGO_PKG_", "CARGO_MANIFEST_", "CARGO_CRATE_", "CARGO_BIN_EXE_"].iter().any(|p| k.starts_with(p))
+                    || ["CARGO_PRIMARY_PACKAGE", "CARGO_TARGET_TMPDIR", "OUT_DIR"].contains(&k.as_ref());
+            if set_for_tests {
+                cmd.env_remove(k.as_ref());
+            }
+        }
+        let status = cmd
             .current_dir(&root)
-            .args([
-                "build",
-                "--bins",
-                "-p",
-                "tpsp-coordinator",
-                "-p",
-                "tpsp-learner",
-                "-p",
-                "tpsp-actor",
-                "-p",
-                "tpsp-perturber",
-            ])
+            // The workspace's binaries with its test targets, so that features resolve as under
+            // the README's `cargo test --workspace` (dev-dependencies included) and what that
+            // build made is reused (`cargo build --bins -p …`, what this was, resolved them
+            // without the dev-dependencies).
+            .args(["build", "--workspace", "--bins", "--tests"])
             .status();
         match status {
             Ok(s) if s.success() => {}
