@@ -513,6 +513,7 @@ mod tests {
             ttc: 1.0,
             ep: 1.0,
             km: 0.1,
+            ttc_fail: None,
         };
         let rows = family_rows(&[
             ep("gen/merge/1", true),

@@ -35,6 +35,9 @@ pub struct EvalEpisode {
     pub ttc: f32,
     pub ep: f32,
     pub km: f32,
+    /// Where the TTC test first failed: step, object, both speeds and the gap.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ttc_fail: Option<tpsp_sim::metrics::TtcFail>,
 }
 
 /// Percentages over the evaluated episodes (NC, DAC, TTC, EP are means × 100).
@@ -191,6 +194,7 @@ fn record(id: &str, f: &FinishedEpisode) -> EvalEpisode {
         ttc: m.ttc,
         ep: m.ep,
         km: m.km,
+        ttc_fail: m.ttc_fail,
     }
 }
 

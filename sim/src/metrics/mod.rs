@@ -103,6 +103,38 @@ pub struct EpisodeMetrics {
     pub at_fault: bool,
     /// The ego's (first) collision was with a pedestrian or cyclist.
     pub collided_vru: bool,
+    /// Where the TTC test first failed, if it did.
+    pub ttc_fail: Option<TtcFail>,
+}
+
+/// The first TTC failure of an episode: what a reader needs to tell a tailgate from a late
+/// approach to a stopped car.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TtcFail {
+    /// Steps taken when it failed (0: the initial state).
+    pub step: u32,
+    /// The offending object's index.
+    pub object: u32,
+    /// The ego's speed then (m/s).
+    pub ego_speed: f32,
+    /// The offending object's speed then (m/s).
+    pub object_speed: f32,
+    /// Centre distance, minus both half lengths (m): about the bumper-to-bumper gap of a lead.
+    pub gap_m: f32,
+}
+
+impl TtcFail {
+    fn of(w: &World, ego: usize, j: usize, step: u32) -> TtcFail {
+        let (dx, dy) = (w.x[j] - w.x[ego], w.y[j] - w.y[ego]);
+        let o = &w.scene.objects;
+        TtcFail {
+            step,
+            object: j as u32,
+            ego_speed: w.speed[ego],
+            object_speed: (w.vx[j] * w.vx[j] + w.vy[j] * w.vy[j]).sqrt(),
+            gap_m: (dx * dx + dy * dy).sqrt() - 0.5 * (o.length[ego] + o.length[j]),
+        }
+    }
 }
 
 impl CollisionKind {
@@ -256,6 +288,7 @@ pub struct MetricsTracker {
     ego: usize,
     nc: f32,
     ttc: f32,
+    ttc_fail: Option<TtcFail>,
     goal: bool,
     collided: bool,
     off_road: bool,
@@ -275,7 +308,8 @@ impl MetricsTracker {
     /// Start tracking at the episode start (checks TTC on the initial state).
     pub fn new(w: &World) -> MetricsTracker {
         let ego = w.ego_obj();
-        let ttc = if ttc_hit(w, ego) { 0.0 } else { 1.0 };
+        let ttc_fail = ttc_offender(w, ego).map(|j| TtcFail::of(w, ego, j, 0));
+        let ttc = if ttc_fail.is_some() { 0.0 } else { 1.0 };
         let (route_start, _) = route_progress(&w.scene, [w.x[ego], w.y[ego]]);
         let goal = w.goal.first().copied().unwrap_or([w.x[ego], w.y[ego]]);
         let route_target = route_progress(&w.scene, goal).0 - w.cfg.goal_radius_m;
@@ -283,6 +317,7 @@ impl MetricsTracker {
             ego,
             nc: 1.0,
             ttc,
+            ttc_fail,
             goal: false,
             collided: false,
             off_road: false,
@@ -337,8 +372,11 @@ impl MetricsTracker {
                 self.nc = 0.0;
             }
         }
-        if self.ttc > 0.0 && ttc_hit(w, ego) {
+        if self.ttc > 0.0
+            && let Some(j) = ttc_offender(w, ego)
+        {
             self.ttc = 0.0;
+            self.ttc_fail = Some(TtcFail::of(w, ego, j, self.steps));
         }
         self.ended = w.done.first().copied().unwrap_or(true);
     }
@@ -359,6 +397,7 @@ impl MetricsTracker {
             collision_kind: self.kind,
             at_fault: self.at_fault,
             collided_vru: self.vru,
+            ttc_fail: self.ttc_fail,
         }
     }
 }

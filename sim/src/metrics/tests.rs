@@ -132,6 +132,11 @@ fn ttc_fails_when_closing_within_0_9_s_even_without_a_collision() {
     assert!(!m.collided, "{m:?}");
     assert!((gap(&w) - 0.88).abs() < 0.01, "gap {}", gap(&w));
     assert_eq!((m.ttc, m.nc, m.dac), (0.0, 1.0, 1.0));
+    // It first failed after 11 steps of 0.5 m (the gap 10 → 4.5 m, which the 0.9 s projection
+    // just touches: a hit), at full speed, on car 1.
+    let f = m.ttc_fail.expect("the failure is recorded");
+    assert_eq!((f.step, f.object, f.ego_speed, f.object_speed), (11, 1, 5.0, 0.0), "{f:?}");
+    assert!((f.gap_m - 4.5).abs() < 0.01, "{f:?}");
     // Braking at an 8 m gap keeps the 0.9 s projection clear: TTC = 1.
     let mut w = world(&sc, &Perturbation::ZERO);
     let mut braking = false;
@@ -140,7 +145,7 @@ fn ttc_fails_when_closing_within_0_9_s_even_without_a_collision() {
         if braking { brake(w) } else { coast() }
     });
     assert!((gap(&w) - 4.88).abs() < 0.01, "gap {}", gap(&w));
-    assert_eq!((m.ttc, m.nc), (1.0, 1.0));
+    assert_eq!((m.ttc, m.nc, m.ttc_fail), (1.0, 1.0, None));
 }
 
 #[test]
