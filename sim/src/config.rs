@@ -137,6 +137,11 @@ pub struct RewardConfig {
     /// metric's test (its box, moved along its heading at its speed by 0.3, 0.6 or 0.9 s, hits
     /// an object ahead moved at its own velocity; ARCHITECTURE §6) pays −`ttc_violation`.
     pub ttc_violation: f32,
+    /// Paid once (−`ttc_first`), at the first step of an episode at which the agent fails the
+    /// TTC test (default 0, off): the metric is binary per episode, and a per-step cost alone
+    /// prices a short violation (say, arriving at the goal at speed behind a stopped car, 1–4
+    /// steps) below the time it saves.
+    pub ttc_first: f32,
     /// Paid every step the agent drives, the goal or collision step included (default 0, off).
     /// A negative value is a time cost: the same route driven in fewer steps pays more, which
     /// the sparse goal reward (+0.5, discounted over up to 80 steps) and the progress shaping
@@ -165,6 +170,7 @@ impl RewardConfig {
         goal: 0.5,
         goal_progress: 0.0,
         ttc_violation: 0.0,
+        ttc_first: 0.0,
         per_step: 0.0,
         timeout: 0.0,
     };
@@ -268,6 +274,7 @@ impl SimConfig {
             ("reward.goal", self.reward.goal),
             ("reward.goal_progress", self.reward.goal_progress),
             ("reward.ttc_violation", self.reward.ttc_violation),
+            ("reward.ttc_first", self.reward.ttc_first),
             ("reward.per_step", self.reward.per_step),
             ("reward.timeout", self.reward.timeout),
         ] {

@@ -96,6 +96,8 @@ pub struct World {
     /// Per agent: off-road at the last step (only such an agent can be beyond a road edge
     /// without touching one, so only it needs the drivable-area test).
     was_off_road: Vec<bool>,
+    /// Per agent: has failed the TTC test this episode (`reward.ttc_first` is paid once).
+    ttc_failed: Vec<bool>,
     /// Per agent: distance to the goal at the last step, and at t₀ (goal-progress shaping).
     goal_dist: Vec<f32>,
     goal_dist0: Vec<f32>,
@@ -137,6 +139,7 @@ impl World {
             reward: Vec::new(),
             episode_return: Vec::new(),
             was_off_road: Vec::new(),
+            ttc_failed: Vec::new(),
             goal_dist: Vec::new(),
             goal_dist0: Vec::new(),
             lane_cache: Vec::new(),
@@ -198,6 +201,7 @@ impl World {
             &mut self.expert,
             &mut self.done,
             &mut self.was_off_road,
+            &mut self.ttc_failed,
             &mut self.traffic_live,
             &mut self.traffic_held,
         ] {
@@ -315,6 +319,8 @@ impl World {
         self.episode_return.resize(na, 0.0);
         self.was_off_road.clear();
         self.was_off_road.resize(na, false);
+        self.ttc_failed.clear();
+        self.ttc_failed.resize(na, false);
         self.goal_dist.clear();
         self.goal_dist0.clear();
         // Lane caches keep their room across episodes (new ones only for more agents).
@@ -539,17 +545,25 @@ impl World {
         }
     }
 
-    /// TTC shaping (`reward.ttc_violation`, off by default): −w for every agent still driving
-    /// that fails the TTC metric's test this step.
+    /// TTC shaping (`reward.ttc_violation` and `reward.ttc_first`, off by default): −w for
+    /// every agent that drove this step and fails the TTC metric's test after it, the step
+    /// that ended its episode included (the metric counts that step too: an ego that reaches
+    /// its goal at speed, a few metres behind a stopped car, fails TTC there), and
+    /// −`ttc_first` once, at its first such step of the episode.
     pub fn pay_ttc_shaping(&mut self) {
-        let w = self.cfg.reward.ttc_violation;
-        if w == 0.0 {
+        let (w, first) = (self.cfg.reward.ttc_violation, self.cfg.reward.ttc_first);
+        if w == 0.0 && first == 0.0 {
             return;
         }
         for a in 0..self.agents.len() {
-            if !self.done[a] && crate::metrics::ttc_hit(self, self.agents[a] as usize) {
-                self.reward[a] -= w;
-                self.episode_return[a] -= w;
+            // A done agent's events are cleared each step, so any event means it drove this one.
+            let e = self.events[a];
+            let drove = !self.done[a] || e.goal || e.off_road || e.collided_with.is_some();
+            if drove && crate::metrics::ttc_hit(self, self.agents[a] as usize) {
+                let pay = if self.ttc_failed[a] { w } else { w + first };
+                self.ttc_failed[a] = true;
+                self.reward[a] -= pay;
+                self.episode_return[a] -= pay;
             }
         }
     }
@@ -1073,26 +1087,38 @@ mod tests {
     fn ttc_shaping_pays_per_violating_step() {
         // Ego at 10 m/s coasting into a car at 1 m/s 20 m ahead (a 15.5 m gap closing at 9 m/s):
         // the TTC test fails once the gap is under 0.9 s · 9 m/s = 8.1 m, i.e. from about step
-        // 9 until the collision at step 18, and each such step pays −0.1.
+        // 9 until the collision at step 18, that step included (the metric counts it), and each
+        // such step pays −0.1; the first pays −1.0 more with `ttc_first`.
         let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(20.0, 0.0, 1.0)], 5.5));
         let shaped = RewardConfig { ttc_violation: 0.1, ..RewardConfig::default() };
+        let once = RewardConfig { ttc_first: 1.0, ..shaped };
         let mut plain = World::new(SimConfig::default(), &apply(&scene, &Perturbation::ZERO).unwrap());
         let mut w = World::new(
             SimConfig { reward: shaped, ..SimConfig::default() },
             &apply(&scene, &Perturbation::ZERO).unwrap(),
         );
+        let mut w1 = World::new(
+            SimConfig { reward: once, ..SimConfig::default() },
+            &apply(&scene, &Perturbation::ZERO).unwrap(),
+        );
         let keep = encode_action(0.0, 0.0);
-        let mut violations = 0;
+        let (mut violations, mut last_paid) = (0, false);
         while !w.is_over() {
+            let drove = !w.done[0];
             w.step(&[keep]);
+            w1.step(&[keep]);
             plain.step(&[keep]);
-            if !w.done[0] {
-                violations += crate::metrics::ttc_hit(&w, 0) as usize;
+            if drove {
+                last_paid = crate::metrics::ttc_hit(&w, 0);
+                violations += last_paid as usize;
             }
         }
-        assert!((7..=10).contains(&violations), "{violations} violating steps");
+        assert!(w.events[0].collided_with.is_some() && last_paid, "the collision step fails TTC and pays");
+        assert!((8..=11).contains(&violations), "{violations} violating steps");
         let diff = plain.episode_return[0] - w.episode_return[0];
         assert!((diff - 0.1 * violations as f32).abs() < 1e-5, "{diff} for {violations}");
+        let diff1 = plain.episode_return[0] - w1.episode_return[0];
+        assert!((diff1 - (1.0 + 0.1 * violations as f32)).abs() < 1e-5, "{diff1} for {violations}, once");
         // Alone on the road: nothing to pay.
         let lone = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5));
         let mut w = World::new(
