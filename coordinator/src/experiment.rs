@@ -339,6 +339,49 @@ pub fn summary(results: &[CellResult], order: &[String], env_steps: u64, baselin
     s
 }
 
+/// Config keys that say where a run listened, not how it learned: [`config_drift`] skips them
+/// (a key, or every key under a section).
+const NOT_LEARNING: &[&str] = &["coordinator", "perturber.addr", "learner.relay_addr"];
+
+/// `t`'s leaves under dotted keys (`sim.reward.ttc_first`); arrays are leaves.
+fn leaves(t: &toml::Table) -> BTreeMap<String, toml::Value> {
+    fn walk(prefix: &str, t: &toml::Table, out: &mut BTreeMap<String, toml::Value>) {
+        for (k, v) in t {
+            let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+            match v {
+                toml::Value::Table(sub) => walk(&key, sub, out),
+                v => {
+                    out.insert(key, v.clone());
+                }
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk("", t, &mut out);
+    out
+}
+
+/// Where a finished cell's recorded config (its run's `config.toml`) differs from the config the
+/// cell would train with now (`now`), one line per key: `key: trained with A, now B`. A key the
+/// record lacks (an option added since) counts only where `now` sets it away from the built-in
+/// `defaults`; a key only the record holds (an option removed since) does not count; nor do the
+/// addresses ([`NOT_LEARNING`]). An empty list: the cell is the grid's as configured now.
+pub fn config_drift(now: &toml::Table, recorded: &toml::Table, defaults: &toml::Table) -> Vec<String> {
+    let (now, recorded, defaults) = (leaves(now), leaves(recorded), leaves(defaults));
+    let skipped =
+        |k: &str| NOT_LEARNING.iter().any(|n| k == *n || k.strip_prefix(n).is_some_and(|r| r.starts_with('.')));
+    let mut out = Vec::new();
+    for (k, v) in now.iter().filter(|(k, _)| !skipped(k)) {
+        match recorded.get(k) {
+            Some(r) if r == v => {}
+            Some(r) => out.push(format!("{k}: trained with {r}, now {v}")),
+            None if defaults.get(k) == Some(v) => {}
+            None => out.push(format!("{k}: trained before the option existed, now {v}")),
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -443,5 +486,31 @@ mod tests {
         assert!(s.contains("## G_φ and buffer B over training"), "{s}");
         // Thirds of the three Δξ points: 0.01, −0.02, 0.04; ξ over the last third 0.3; B 500 at p_B 0.50.
         assert!(s.contains("| t | 1 | 0.0100 | -0.0200 | 0.0400 | 0.300 | 500 | 0.50 |"), "{s}");
+    }
+
+    #[test]
+    fn config_drift_names_what_a_finished_cell_was_trained_with() {
+        let t = |s: &str| s.parse::<toml::Table>().unwrap();
+        let defaults = t("[sim.reward]\nttc_first = 0.0\nper_step = 0.0\n[coordinator]\naddr = \"0.0.0.0:50051\"");
+        let now = t(
+            "[sim.reward]\nttc_first = 1.0\nper_step = -0.02\n[coordinator]\naddr = \"127.0.0.1:0\"\n[perturber]\naddr = \"127.0.0.1:0\"\nlr = 3e-4",
+        );
+        // The same config, listening elsewhere: no drift.
+        let same = t(
+            "[sim.reward]\nttc_first = 1.0\nper_step = -0.02\n[coordinator]\naddr = \"127.0.0.1:42503\"\n[perturber]\naddr = \"127.0.0.1:1\"\nlr = 3e-4",
+        );
+        assert_eq!(config_drift(&now, &same, &defaults), Vec::<String>::new());
+        // A changed value is named with both sides.
+        let changed = t("[sim.reward]\nttc_first = 1.0\nper_step = -0.01\n[perturber]\nlr = 3e-4");
+        assert_eq!(config_drift(&now, &changed, &defaults), ["sim.reward.per_step: trained with -0.01, now -0.02"]);
+        // An option added since: it counts where it is set away from its default (ttc_first), not
+        // where it is at it; an option removed since (threads) does not count.
+        let older = t("[sim.reward]\nper_step = -0.02\n[learner]\nthreads = 2\n[perturber]\nlr = 3e-4");
+        assert_eq!(
+            config_drift(&now, &older, &defaults),
+            ["sim.reward.ttc_first: trained before the option existed, now 1.0"]
+        );
+        let now_default = t("[sim.reward]\nttc_first = 0.0\nper_step = -0.02\n[perturber]\nlr = 3e-4");
+        assert_eq!(config_drift(&now_default, &older, &defaults), Vec::<String>::new());
     }
 }

@@ -15,6 +15,28 @@ pub fn load_config(path: &Path, sets: &[String]) -> Result<RunConfig> {
     Ok(RunConfig::from_layers(&[&text], sets)?)
 }
 
+/// For each finished cell that kept its run's `config.toml`, where that config differs from the
+/// one the cell would train with now ([`experiment::config_drift`]), one line per key.
+fn drifted_cells(cells: &[experiment::Cell], out: &Path, budget: u64, sets: &[String]) -> Result<Vec<String>> {
+    let defaults: toml::Table = RunConfig::default().to_toml().parse().context("the built-in config as TOML")?;
+    let mut lines = Vec::new();
+    for c in cells {
+        let dir = c.dir(out);
+        let recorded = dir.join("config.toml");
+        if !dir.join("bench.json").is_file() || !recorded.is_file() {
+            continue;
+        }
+        let mut s = sets.to_vec();
+        s.extend([format!("run.seed={}", c.seed), format!("run.env_steps={budget}")]);
+        let now: toml::Table = load_config(&c.path, &s)?.to_toml().parse().context("the cell's config as TOML")?;
+        let text = std::fs::read_to_string(&recorded).with_context(|| format!("reading {}", recorded.display()))?;
+        let then: toml::Table = text.parse().with_context(|| format!("parsing {}", recorded.display()))?;
+        let tag = format!("{}-s{}", c.config, c.seed);
+        lines.extend(experiment::config_drift(&now, &then, &defaults).into_iter().map(|d| format!("{tag}: {d}")));
+    }
+    Ok(lines)
+}
+
 fn fmt_secs(s: f64) -> String {
     if s >= 3600.0 { format!("{:.1} h", s / 3600.0) } else { format!("{:.0} min", s / 60.0) }
 }
@@ -60,6 +82,20 @@ pub fn experiment(
     let me = std::env::current_exe().context("locating the coordinator binary")?;
     let n = cells.len();
     let done_before = cells.iter().filter(|c| c.dir(out).join("bench.json").is_file()).count();
+    let drift = drifted_cells(&cells, out, budget, sets)?;
+    if !drift.is_empty() {
+        let list = drift.join("\n  ");
+        if !report_only {
+            bail!(
+                "finished cells in {} were trained with other configs than the ones given now, and the grid would \
+                 mix them:\n  {list}\nmove those cells out of {}, or run with the configs and --set they were \
+                 trained with",
+                out.display(),
+                out.join("cells").display()
+            );
+        }
+        eprintln!("experiment: warning: finished cells trained with other configs than the ones given now:\n  {list}");
+    }
     if report_only {
         finish(&cells, &order, out, budget, baseline)?;
         println!(
