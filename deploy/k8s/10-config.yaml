@@ -27,6 +27,8 @@ data:
     [learner]
     # The trajectory relay for the actors of node 1 (Service tpsp-learner-relay, 40-node0.yaml).
     relay_addr = "0.0.0.0:50063"
+    # configs/tpsp.toml's [learner] (checked as the sections below are).
+    bootstrap_time_limit = false
 
     [perturber]
     enabled = true
@@ -66,3 +68,5 @@ data:
     goal_progress = 4.0
     per_step = -0.02
     ttc_violation = 0.1
+    ttc_first = 1.0
+    timeout = -1.0

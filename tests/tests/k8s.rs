@@ -118,6 +118,10 @@ fn the_manifests_validate_run_our_binaries_and_carry_the_main_jobs_method() {
     for section in ["buffer", "sim"] {
         assert_eq!(cluster.get(section), main.get(section), "[{section}] differs from configs/tpsp.toml");
     }
+    // The method's learner keys (the cluster's [learner] adds its relay address).
+    for (key, value) in main["learner"].as_table().expect("configs/tpsp.toml has a [learner]") {
+        assert_eq!(cluster["learner"].get(key), Some(value), "learner.{key} differs from configs/tpsp.toml");
+    }
     for key in ["scenes", "eval_scenes", "eval_episodes"] {
         assert_eq!(cluster["run"].get(key), main["run"].get(key), "run.{key} differs from configs/tpsp.toml");
     }
