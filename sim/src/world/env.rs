@@ -559,7 +559,9 @@ impl World {
             // A done agent's events are cleared each step, so any event means it drove this one.
             let e = self.events[a];
             let drove = !self.done[a] || e.goal || e.off_road || e.collided_with.is_some();
-            if drove && crate::metrics::ttc_hit(self, self.agents[a] as usize) {
+            // With only `ttc_first`, an agent that has paid it owes nothing more: skip the test.
+            let owes = w != 0.0 || !self.ttc_failed[a];
+            if drove && owes && crate::metrics::ttc_hit(self, self.agents[a] as usize) {
                 let pay = if self.ttc_failed[a] { w } else { w + first };
                 self.ttc_failed[a] = true;
                 self.reward[a] -= pay;
