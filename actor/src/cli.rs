@@ -126,6 +126,20 @@ enum Cmd {
         #[command(flatten)]
         sim: BenchSim,
     },
+    /// One episode of a policy on one scene, step by step: the ego's speed and distance to
+    /// its goal, the action taken, and the policy's distribution over the acceleration bins.
+    Trace {
+        #[arg(long)]
+        policy: std::path::PathBuf,
+        /// A generated scene id (gen/<family>/<seed>) or a scene file.
+        #[arg(long)]
+        scene: String,
+        /// Sample actions with this seed instead of taking the most likely one.
+        #[arg(long)]
+        sample: Option<u64>,
+        #[command(flatten)]
+        sim: BenchSim,
+    },
     /// Chunk throughput over iceoryx2 shared memory and over the trajectory relay on loopback,
     /// in one run (GB/s, env steps/s, and relay / shm as a ratio; medians over repeats).
     BenchTransport {
@@ -240,6 +254,7 @@ pub fn main() -> std::process::ExitCode {
             stage2_search(&policy, &scenes, cfg, &out, &sim)
         }
         Cmd::Render { policy, scene, z, note, out, sim } => render(&policy, &scene, &z, note.as_deref(), &out, &sim),
+        Cmd::Trace { policy, scene, sample, sim } => trace(&policy, &scene, sample, &sim),
         Cmd::BenchTransport { config, chunks, repeats } => bench_transport(config.as_deref(), chunks, repeats),
         Cmd::InjectChunk { run_id, kind, config, obs_dim, count, actor_id } => {
             inject_chunk(&run_id, &kind, config.as_deref(), obs_dim, count, actor_id)
@@ -569,6 +584,17 @@ fn scene_by_id(id: &str) -> Result<std::sync::Arc<tpsp_sim::scene::Scene>> {
     };
     let src = SceneSource::parse(&spec).with_context(|| format!("scene {id:?}"))?;
     Ok(src.get(0)?)
+}
+
+/// `actor trace`: see [`crate::trace`].
+fn trace(policy: &std::path::Path, scene: &str, sample: Option<u64>, args: &BenchSim) -> Result<()> {
+    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
+    let init = crate::trace::start_of(&scene_by_id(scene)?)?;
+    let t = crate::trace::trace(&p, &init, sim, sample)?;
+    let actions = sample.map_or_else(|| "greedy".to_string(), |s| format!("sampled (seed {s})"));
+    println!("policy v{version} on {scene}, {actions} actions, traffic {}", args.traffic);
+    print!("{}", crate::trace::table(&t));
+    Ok(())
 }
 
 fn render(

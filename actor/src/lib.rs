@@ -11,5 +11,6 @@ pub mod collect;
 pub mod eval;
 pub mod perturb;
 pub mod render;
+pub mod trace;
 pub mod transport_bench;
 pub mod worker;

@@ -28,17 +28,22 @@ pub struct Traced {
 impl Traced {
     /// "goal", "collision", "off-road" or "timeout", with the length in steps.
     pub fn outcome(&self) -> String {
-        let what = if self.collided {
-            "collision"
-        } else if self.off_road {
-            "off-road"
-        } else if self.goal {
-            "goal"
-        } else {
-            "timeout"
-        };
-        format!("{what} at step {}", self.length)
+        outcome(self.collided, self.off_road, self.goal, self.length)
     }
+}
+
+/// How an episode ended, "collision", "off-road", "goal" or "timeout", with its length in steps.
+pub fn outcome(collided: bool, off_road: bool, goal: bool, length: u32) -> String {
+    let what = if collided {
+        "collision"
+    } else if off_road {
+        "off-road"
+    } else if goal {
+        "goal"
+    } else {
+        "timeout"
+    };
+    format!("{what} at step {length}")
 }
 
 /// Run `policy` greedily on `init` and record every present object's path; the objects in

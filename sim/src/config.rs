@@ -154,6 +154,20 @@ pub struct RewardConfig {
     /// the last stretch of the shaping and the small goal reward, which the near-miss cost
     /// can outweigh.
     pub timeout: f32,
+    /// Acceleration cost weight w (default 0, off): each step an agent drives pays
+    /// −w·(a / 4 m/s²)², a the acceleration of its action (an L2 control cost, a comfort
+    /// term). Without it a policy is free to drive by alternating hard braking and hard
+    /// acceleration, whose mean sets its pace: its sampled actions keep the pace and its most
+    /// likely action, flipping between the two, does not.
+    pub accel: f32,
+    /// When off-road ends an agent's episode (`offroad_ends_episode`), it also pays what the
+    /// rest of the episode would have cost it: `per_step` for each step left and `timeout`
+    /// (default false). Without it, ending the episode off-road (`off_road` once, −0.75) is
+    /// cheaper than any wait longer than about 10 steps under `per_step` −0.02 and `timeout`
+    /// −1, and a policy that expects to wait (a pedestrian on the crossing) learns to leave the
+    /// road. A collision (−3.5) already costs more than any rest of an episode (at most 80
+    /// steps of `per_step` and `timeout`).
+    pub offroad_pays_rest: bool,
 }
 
 impl Default for RewardConfig {
@@ -173,6 +187,8 @@ impl RewardConfig {
         ttc_first: 0.0,
         per_step: 0.0,
         timeout: 0.0,
+        accel: 0.0,
+        offroad_pays_rest: false,
     };
 }
 
@@ -277,6 +293,7 @@ impl SimConfig {
             ("reward.ttc_first", self.reward.ttc_first),
             ("reward.per_step", self.reward.per_step),
             ("reward.timeout", self.reward.timeout),
+            ("reward.accel", self.reward.accel),
         ] {
             if !v.is_finite() {
                 errs.push(format!("{k} must be finite, got {v}"));

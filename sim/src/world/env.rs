@@ -606,6 +606,13 @@ impl World {
                 continue;
             }
             let (acc, steer) = decode_action(actions.get(a).copied().unwrap_or(0));
+            let w_acc = self.cfg.reward.accel;
+            if w_acc != 0.0 {
+                // The control cost of this step's action, paid with the step's other rewards.
+                let c = -w_acc * (acc / super::dynamics::MAX_ACCEL_MPS2).powi(2);
+                self.reward[a] = c;
+                self.episode_return[a] += c;
+            }
             let mut s = KinState { x: self.x[j], y: self.y[j], heading: self.heading[j], speed: self.speed[j] };
             bicycle_step(&mut s, acc, steer, o.length[j]);
             let (sn, cs) = s.heading.sin_cos();
@@ -820,7 +827,8 @@ impl World {
                 self.goal_dist[a] = d;
             }
             self.events[a] = StepEvents { collided_with: hit, off_road, goal };
-            self.reward[a] = r;
+            // `advance` set the reward to this step's control cost (0 without one).
+            self.reward[a] += r;
             self.episode_return[a] += r;
         }
         // 4. Collided or arrived agents are removed and their episode ends.
@@ -831,6 +839,13 @@ impl World {
             {
                 self.done[a] = true;
                 self.present[self.agents[a] as usize] = false;
+                if rw.offroad_pays_rest && ev.off_road && ev.collided_with.is_none() && !ev.goal {
+                    // Steps k+1..=EPISODE_STEPS are no longer driven; the limit would have
+                    // ended the episode with the time-out cost.
+                    let rest = rw.per_step * EPISODE_STEPS.saturating_sub(self.step_idx) as f32 + rw.timeout;
+                    self.reward[a] += rest;
+                    self.episode_return[a] += rest;
+                }
             }
         }
     }
@@ -888,6 +903,56 @@ mod tests {
         let (r, g, k) = run(cost, 0.0);
         assert!(g && k == 79);
         assert_eq!(r, 0.5);
+    }
+
+    #[test]
+    fn the_acceleration_cost_is_paid_on_every_step_driven() {
+        let cost = RewardConfig { accel: 0.02, ..RewardConfig::default() };
+        // Holding 10 m/s (the 0 m/s² bin) costs nothing: the goal at step 79, +0.5.
+        let (r, g, k) = run(cost, 0.0);
+        assert!(g && k == 79);
+        assert_eq!(r, 0.5);
+        // Braking at 4 m/s² (the full scale) from 10 m/s stops after 12.5 m and runs out the
+        // 80 steps: 0.02 · (4/4)² = 0.02 on each, whether moving or stopped.
+        let (r, g, k) = run(cost, -4.0);
+        assert!(!g && k == EPISODE_STEPS);
+        assert!((r + 0.02 * 80.0).abs() < 1e-5, "{r}");
+        // The 4/3 m/s² bin pays 0.02 · (1/3)² a step, until the goal ends the episode.
+        let (r, g, k) = run(cost, 4.0 / 3.0);
+        assert!(g && k < 79, "goal {g} at step {k}");
+        assert!((r - (0.5 - 0.02 / 9.0 * k as f32)).abs() < 1e-5, "{r} at step {k}");
+    }
+
+    /// Ego alone at 10 m/s on a 5.5 m road, steering hard left from the start: off-road ends
+    /// its episode. Returns (return, step it ended, off-road).
+    fn drive_off(reward: RewardConfig) -> (f32, usize, bool) {
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5));
+        let cfg = SimConfig { reward, offroad_ends_episode: true, ..SimConfig::default() };
+        let mut w = World::new(cfg, &apply(&scene, &Perturbation::ZERO).unwrap());
+        let left = encode_action(0.0, 0.6);
+        let mut off = false;
+        while !w.is_over() {
+            w.step(&[left]);
+            off |= w.events[0].off_road;
+        }
+        (w.episode_return[0], w.step_idx, off)
+    }
+
+    #[test]
+    fn an_episode_ended_off_road_pays_the_rest_of_its_time() {
+        let base = RewardConfig { per_step: -0.02, timeout: -1.0, ..RewardConfig::default() };
+        let (r0, k, off) = drive_off(base);
+        assert!(off && k < 20, "off-road {off} at step {k}");
+        // Without the option: k steps of the time cost and the off-road cost once.
+        assert!((r0 - (-0.02 * k as f32 - 0.75)).abs() < 1e-5, "{r0}");
+        // With it: the 80 − k steps not driven and the time-out cost on top, so the return is
+        // that of driving on the road until the limit (80 steps, time-out), less 0.75.
+        let (r1, k1, _) = drive_off(RewardConfig { offroad_pays_rest: true, ..base });
+        assert_eq!(k1, k);
+        assert!((r1 - (-0.02 * 80.0 - 1.0 - 0.75)).abs() < 1e-4, "{r1}");
+        // An ego that arrives pays nothing more (it never went off-road).
+        let (r2, g2, _) = run(RewardConfig { offroad_pays_rest: true, ..base }, 0.0);
+        assert!(g2 && (r2 - (0.5 - 0.02 * 79.0)).abs() < 1e-5, "{r2}");
     }
 
     #[test]
