@@ -70,3 +70,5 @@ data:
     ttc_violation = 0.1
     ttc_first = 1.0
     timeout = -1.0
+    accel = 0.02
+    offroad_pays_rest = true
