@@ -23,6 +23,11 @@ impl Cell {
     pub fn dir(&self, out: &Path) -> PathBuf {
         out.join("cells").join(format!("{}-s{}", self.config, self.seed))
     }
+
+    /// The cell is finished: its benchmark (`bench.json`) is written.
+    pub fn finished(&self, out: &Path) -> bool {
+        self.dir(out).join("bench.json").is_file()
+    }
 }
 
 /// The cells of `configs` (names in `configs/` or paths) × seeds 1..=`seeds`, seed-major: every

@@ -21,9 +21,8 @@ fn drifted_cells(cells: &[experiment::Cell], out: &Path, budget: u64, sets: &[St
     let defaults: toml::Table = RunConfig::default().to_toml().parse().context("the built-in config as TOML")?;
     let mut lines = Vec::new();
     for c in cells {
-        let dir = c.dir(out);
-        let recorded = dir.join("config.toml");
-        if !dir.join("bench.json").is_file() || !recorded.is_file() {
+        let recorded = c.dir(out).join("config.toml");
+        if !c.finished(out) || !recorded.is_file() {
             continue;
         }
         let mut s = sets.to_vec();
@@ -81,7 +80,7 @@ pub fn experiment(
     std::fs::write(out.join(".gitignore"), "cells/*/run/\n")?;
     let me = std::env::current_exe().context("locating the coordinator binary")?;
     let n = cells.len();
-    let done_before = cells.iter().filter(|c| c.dir(out).join("bench.json").is_file()).count();
+    let done_before = cells.iter().filter(|c| c.finished(out)).count();
     let drift = drifted_cells(&cells, out, budget, sets)?;
     if !drift.is_empty() {
         let list = drift.join("\n  ");
@@ -114,10 +113,7 @@ pub fn experiment(
     // before selection existed): select and benchmark now, before training anything.
     for cell in &cells {
         let dir = cell.dir(out);
-        if dir.join("bench.json").is_file()
-            && !dir.join("selected/bench.json").is_file()
-            && dir.join("run/checkpoints").is_dir()
-        {
+        if cell.finished(out) && !dir.join("selected/bench.json").is_file() && dir.join("run/checkpoints").is_dir() {
             select_and_bench(&format!("{} seed {}", cell.config, cell.seed), &dir)?;
             write_outputs(&cells, &order, out, budget, baseline)?;
         }
@@ -126,11 +122,11 @@ pub fn experiment(
     for (i, cell) in cells.iter().enumerate() {
         let dir = cell.dir(out);
         let tag = format!("[{}/{n}] {} seed {}", i + 1, cell.config, cell.seed);
-        if dir.join("bench.json").is_file() {
+        if cell.finished(out) {
             println!("{tag}: finished, skipped");
             continue;
         }
-        let left = cells[i..].iter().filter(|c| !c.dir(out).join("bench.json").is_file()).count();
+        let left = cells[i..].iter().filter(|c| !c.finished(out)).count();
         let eta = if spent.is_empty() {
             "ETA after the first cell".to_string()
         } else {
