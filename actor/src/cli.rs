@@ -137,6 +137,10 @@ enum Cmd {
         /// Sample actions with this seed instead of taking the most likely one.
         #[arg(long)]
         sample: Option<u64>,
+        /// A run config (a run directory's config.toml) whose `[sim.reward]` prices the steps
+        /// in the reward column (default: the simulator's defaults, the paper's reward).
+        #[arg(long)]
+        rewards: Option<std::path::PathBuf>,
         #[command(flatten)]
         sim: BenchSim,
     },
@@ -254,7 +258,7 @@ pub fn main() -> std::process::ExitCode {
             stage2_search(&policy, &scenes, cfg, &out, &sim)
         }
         Cmd::Render { policy, scene, z, note, out, sim } => render(&policy, &scene, &z, note.as_deref(), &out, &sim),
-        Cmd::Trace { policy, scene, sample, sim } => trace(&policy, &scene, sample, &sim),
+        Cmd::Trace { policy, scene, sample, rewards, sim } => trace(&policy, &scene, sample, rewards.as_deref(), &sim),
         Cmd::BenchTransport { config, chunks, repeats } => bench_transport(config.as_deref(), chunks, repeats),
         Cmd::InjectChunk { run_id, kind, config, obs_dim, count, actor_id } => {
             inject_chunk(&run_id, &kind, config.as_deref(), obs_dim, count, actor_id)
@@ -587,8 +591,18 @@ fn scene_by_id(id: &str) -> Result<std::sync::Arc<tpsp_sim::scene::Scene>> {
 }
 
 /// `actor trace`: see [`crate::trace`].
-fn trace(policy: &std::path::Path, scene: &str, sample: Option<u64>, args: &BenchSim) -> Result<()> {
-    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
+fn trace(
+    policy: &std::path::Path,
+    scene: &str,
+    sample: Option<u64>,
+    rewards: Option<&std::path::Path>,
+    args: &BenchSim,
+) -> Result<()> {
+    let (p, version, mut sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
+    if let Some(path) = rewards {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        sim.reward = RunConfig::from_layers(&[&text], &[]).with_context(|| format!("{}", path.display()))?.sim.reward;
+    }
     let init = crate::trace::start_of(&scene_by_id(scene)?)?;
     let t = crate::trace::trace(&p, &init, sim, sample)?;
     let actions = sample.map_or_else(|| "greedy".to_string(), |s| format!("sampled (seed {s})"));

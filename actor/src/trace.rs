@@ -27,6 +27,10 @@ pub struct TraceStep {
     pub p_accel: [f32; NUM_ACCEL],
     pub mean_accel: f32,
     pub value: f32,
+    /// Does this state fail the TTC metric's test (`*` in the table)?
+    pub ttc_fail: bool,
+    /// The reward the action earned (every term of `sim.reward`).
+    pub reward: f32,
 }
 
 /// A traced episode and how it ended.
@@ -82,8 +86,13 @@ pub fn trace(policy: &Policy, init: &EpisodeInit, sim: SimConfig, sample: Option
             p_accel,
             mean_accel,
             value: v[0],
+            ttc_fail: tpsp_sim::metrics::ttc_offender(w, j).is_some(),
+            reward: 0.0,
         });
         venv.step(&a, |_| start.clone());
+        if let Some(last) = steps.last_mut() {
+            last.reward = venv.rewards[0];
+        }
         if let Some(f) = venv.finished.first() {
             return Ok(Trace { steps, length: f.length, goal: f.goal, collided: f.collided, off_road: f.off_road });
         }
@@ -98,13 +107,13 @@ pub fn start_of(scene: &std::sync::Arc<Scene>) -> anyhow::Result<EpisodeInit> {
 /// The trace as a table, one line per step, and how the episode ended.
 pub fn table(t: &Trace) -> String {
     let mut s = String::from(
-        "step  speed  to goal   accel  steer   π(accel bin): -4.0 -2.7 -1.3  0.0 +1.3 +2.7 +4.0   mean   value\n",
+        "step  speed  to goal   accel  steer   π(accel bin): -4.0 -2.7 -1.3  0.0 +1.3 +2.7 +4.0   mean   value  ttc  reward\n",
     );
     for st in &t.steps {
         let p: Vec<String> = st.p_accel.iter().map(|q| format!("{q:4.2}")).collect();
         let _ = writeln!(
             s,
-            "{:4}  {:5.2}  {:6.2} m  {:+5.2}  {:+5.2}                 {}  {:+5.2}  {:+6.3}",
+            "{:4}  {:5.2}  {:6.2} m  {:+5.2}  {:+5.2}                 {}  {:+5.2}  {:+6.3}    {}  {:+6.3}",
             st.step,
             st.speed,
             st.goal_dist,
@@ -112,7 +121,9 @@ pub fn table(t: &Trace) -> String {
             st.steer,
             p.join(" "),
             st.mean_accel,
-            st.value
+            st.value,
+            if st.ttc_fail { '*' } else { ' ' },
+            st.reward
         );
     }
     let _ = writeln!(s, "ended: {}", crate::render::outcome(t.collided, t.off_road, t.goal, t.length));
@@ -161,5 +172,20 @@ mod tests {
         let s1 = trace(&p, &init, sim, Some(9)).unwrap();
         assert_eq!(s1.steps, trace(&p, &init, sim, Some(9)).unwrap().steps);
         assert!(table(&a).lines().last().unwrap().starts_with("ended: "));
+        // The rewards of the steps are the episode's return.
+        let ret: f32 = a.steps.iter().map(|st| st.reward).sum();
+        let mut venv =
+            VecEnv::new(SimConfig { control: Control::Sdc, ..sim }, 1, 1, 1, |_| EpisodeStart::new(init.clone(), 0))
+                .unwrap();
+        let acts: Vec<u16> =
+            a.steps.iter().map(|st| tpsp_sim::world::dynamics::encode_action(st.accel, st.steer)).collect();
+        let mut ret_env = None;
+        for act in acts {
+            venv.step(&[act], |_| EpisodeStart::new(init.clone(), 0));
+            if let Some(f) = venv.finished.first() {
+                ret_env = Some(f.ego_return);
+            }
+        }
+        assert!((ret - ret_env.unwrap()).abs() < 1e-4, "{ret} vs {ret_env:?}");
     }
 }

@@ -141,7 +141,9 @@ impl ReportBounds {
         let l = EPISODE_STEPS as f64;
         let rw = &cfg.sim.reward;
         let reach_m = l * tpsp_sim::scene::DT_S as f64 * MAX_PLAUSIBLE_SPEED_MPS;
-        let per_step = (rw.per_step.abs() + rw.off_road.abs() + rw.ttc_violation.abs() + rw.accel.abs()) as f64;
+        let per_step =
+            (rw.per_step.abs() + rw.off_road.abs() + rw.ttc_violation.abs() + rw.ttc_margin.abs() + rw.accel.abs())
+                as f64;
         let once = (rw.collision.abs() + rw.goal.abs() + rw.timeout.abs() + rw.ttc_first.abs()) as f64;
         // The progress shaping sums to goal_progress · (d_0 − d_end)/d_0, d_0 ≥ its floor.
         let shaping = rw.goal_progress.abs() as f64 * (1.0 + reach_m / GOAL_PROGRESS_MIN_SCALE_M as f64);
@@ -1041,7 +1043,9 @@ mod tests {
         // The bound holds what the rewards can pay: 80 steps of every per-step cost, the
         // one-off terms and the shaping (d_0 ≥ 10 m, at most 800 m driven).
         let rw = &c.cfg.sim.reward;
-        let hand = 80.0 * (rw.per_step.abs() + rw.off_road.abs() + rw.ttc_violation.abs() + rw.accel.abs()) as f64
+        let hand = 80.0
+            * (rw.per_step.abs() + rw.off_road.abs() + rw.ttc_violation.abs() + rw.ttc_margin.abs() + rw.accel.abs())
+                as f64
             + (rw.collision.abs() + rw.goal.abs() + rw.timeout.abs() + rw.ttc_first.abs()) as f64
             + rw.goal_progress.abs() as f64 * (1.0 + 800.0 / 10.0);
         assert!((b.max_abs_return - hand).abs() < 1e-3, "{} vs {hand}", b.max_abs_return);

@@ -142,6 +142,15 @@ pub struct RewardConfig {
     /// prices a short violation (say, arriving at the goal at speed behind a stopped car, 1–4
     /// steps) below the time it saves.
     pub ttc_first: f32,
+    /// TTC margin weight w (default 0, off): each step at which the agent drove and fails the
+    /// TTC test with its horizon stretched to `ttc_margin_s` (projections every 0.3 s up to it)
+    /// pays −w. The metric's test (0.9 s) is binary and fails only in the last few steps of a
+    /// closing approach, by which time braking cannot save it; the stretched test fails
+    /// earlier in the same approach, for more steps the faster the ego closes, so it prices
+    /// the whole approach rather than its end.
+    pub ttc_margin: f32,
+    /// Horizon of the TTC margin test, s (default 1.5; in [0.9, 3]).
+    pub ttc_margin_s: f32,
     /// Paid every step the agent drives, the goal or collision step included (default 0, off).
     /// A negative value is a time cost: the same route driven in fewer steps pays more, which
     /// the sparse goal reward (+0.5, discounted over up to 80 steps) and the progress shaping
@@ -185,6 +194,8 @@ impl RewardConfig {
         goal_progress: 0.0,
         ttc_violation: 0.0,
         ttc_first: 0.0,
+        ttc_margin: 0.0,
+        ttc_margin_s: 1.5,
         per_step: 0.0,
         timeout: 0.0,
         accel: 0.0,
@@ -210,6 +221,13 @@ pub struct SimConfig {
     /// hit a road edge (default false: the paper's reading, −0.75 every off-road step). When
     /// true, the off-road penalty is paid once, at the step the agent leaves the road.
     pub offroad_ends_episode: bool,
+    /// Where an agent's log ends stopped (below 0.5 m/s at its last valid step) and its goal is
+    /// the scene's own (not moved by `reachable_goal`), the goal counts only at a speed of at
+    /// most this, m/s (default 0: off, any speed). A logged driver that stops there stops
+    /// behind something (a stopped lead, a red light's queue); arriving at speed is arriving
+    /// too fast to stop, which the TTC metric fails and the goal alone does not price. A
+    /// training rule, the same for every method: evaluation counts a goal at any speed.
+    pub goal_stop_speed_mps: f32,
     /// Reward weights.
     pub reward: RewardConfig,
     /// Spawn gate *(ours)*: an object whose clock a perturbation changed (δv or δt ≠ 0) may
@@ -251,6 +269,7 @@ impl SimConfig {
         goal_radius_m: crate::world::GOAL_RADIUS_M,
         traffic: Traffic::Log,
         offroad_ends_episode: false,
+        goal_stop_speed_mps: 0.0,
         reward: RewardConfig::DEFAULT,
         spawn_clearance_m: ObsLayout::RADIUS_M,
         spawn_headway_s: 2.0,
@@ -291,6 +310,7 @@ impl SimConfig {
             ("reward.goal_progress", self.reward.goal_progress),
             ("reward.ttc_violation", self.reward.ttc_violation),
             ("reward.ttc_first", self.reward.ttc_first),
+            ("reward.ttc_margin", self.reward.ttc_margin),
             ("reward.per_step", self.reward.per_step),
             ("reward.timeout", self.reward.timeout),
             ("reward.accel", self.reward.accel),
@@ -298,6 +318,14 @@ impl SimConfig {
             if !v.is_finite() {
                 errs.push(format!("{k} must be finite, got {v}"));
             }
+        }
+        let v = self.goal_stop_speed_mps;
+        if !(v.is_finite() && (0.0..=50.0).contains(&v)) {
+            errs.push(format!("goal_stop_speed_mps must be in [0, 50], got {v}"));
+        }
+        let h = self.reward.ttc_margin_s;
+        if !(h.is_finite() && (0.9..=crate::metrics::TTC_MARGIN_MAX_S).contains(&h)) {
+            errs.push(format!("reward.ttc_margin_s must be in [0.9, {}], got {h}", crate::metrics::TTC_MARGIN_MAX_S));
         }
         if errs.is_empty() { Ok(()) } else { Err(ConfigError(errs)) }
     }

@@ -57,6 +57,11 @@ pub const STOPPED_SPEED_MPS: f32 = 0.05;
 pub const TTC_MIN_EGO_SPEED_MPS: f32 = 5e-3;
 /// Projection times of the TTC check, s.
 pub const TTC_PROJECTIONS_S: [f32; 4] = [0.0, 0.3, 0.6, 0.9];
+/// Projection times of the TTC margin test (`sim.reward.ttc_margin`), s: the metric's, then on
+/// in steps of 0.3 s; the test at horizon h uses those up to h.
+pub const TTC_MARGIN_PROJECTIONS_S: [f32; 11] = [0.0, 0.3, 0.6, 0.9, 1.2, 1.5, 1.8, 2.1, 2.4, 2.7, 3.0];
+/// Longest horizon of the TTC margin test, s.
+pub const TTC_MARGIN_MAX_S: f32 = 3.0;
 /// A vehicle whose valid log stays within this distance of its first position is static.
 pub const STATIC_MAX_DISPLACEMENT_M: f32 = 0.5;
 /// Rear axle behind the box centre, as a fraction of the length (nuPlan's Pacifica,
@@ -218,13 +223,27 @@ pub(crate) fn ttc_hit(w: &World, ego: usize) -> bool {
 
 /// The TTC test of [`ttc_hit`], naming the first object (by index) that fails it.
 pub fn ttc_offender(w: &World, ego: usize) -> Option<usize> {
+    ttc_offender_at(w, ego, &TTC_PROJECTIONS_S)
+}
+
+/// The TTC test with its horizon stretched to `horizon_s` (the projections of
+/// [`TTC_MARGIN_PROJECTIONS_S`] up to it, 0.9 s giving the metric's test): does the ego's
+/// projected box hit an object ahead within `horizon_s`?
+#[inline]
+pub(crate) fn ttc_hit_within(w: &World, ego: usize, horizon_s: f32) -> bool {
+    let n = TTC_MARGIN_PROJECTIONS_S.iter().take_while(|&&t| t <= horizon_s + 1e-3).count();
+    ttc_offender_at(w, ego, &TTC_MARGIN_PROJECTIONS_S[..n]).is_some()
+}
+
+/// The TTC test at the projection times `times` (ascending, the first 0).
+fn ttc_offender_at(w: &World, ego: usize, times: &[f32]) -> Option<usize> {
     let speed = w.speed[ego];
     if speed.is_nan() || speed < TTC_MIN_EGO_SPEED_MPS {
         return None;
     }
     let me = w.obb(ego, true);
     let (s, c) = me.heading.sin_cos();
-    let horizon = TTC_PROJECTIONS_S[TTC_PROJECTIONS_S.len() - 1];
+    let horizon = times.last().copied().unwrap_or(0.0);
     for j in 0..w.scene.objects.num_objects {
         if j == ego || !w.present[j] || w.ego_ignore[j] {
             continue;
@@ -237,7 +256,7 @@ pub fn ttc_offender(w: &World, ego: usize) -> Option<usize> {
         if dx * dx + dy * dy > reach * reach {
             continue;
         }
-        for &t in &TTC_PROJECTIONS_S {
+        for &t in times {
             let o_t = Obb { cx: other.cx + vx * t, cy: other.cy + vy * t, ..other };
             let e_t = Obb { cx: me.cx + c * speed * t, cy: me.cy + s * speed * t, ..me };
             if (o_t.cx - e_t.cx) * c + (o_t.cy - e_t.cy) * s <= 0.0 {

@@ -12,7 +12,7 @@ use super::traffic::{Bodies, advance_along_log, nearest_leader, reactive_accel};
 use crate::config::{Control, SimConfig, Traffic};
 use crate::math::Obb;
 use crate::perturb::EpisodeInit;
-use crate::scene::{DT_S, EPISODE_END_STEP, EPISODE_START_STEP, ObjectType, Scene};
+use crate::scene::{DT_S, EPISODE_END_STEP, EPISODE_START_STEP, ObjectLogs, ObjectType, Scene};
 use std::sync::Arc;
 
 /// Controlled steps in an episode (log steps 10 → 90).
@@ -20,6 +20,8 @@ pub const EPISODE_STEPS: usize = EPISODE_END_STEP - EPISODE_START_STEP;
 /// Smallest distance scale of the goal-progress shaping, so an agent whose goal is (almost)
 /// where it starts is not paid for centimetres.
 pub const GOAL_PROGRESS_MIN_SCALE_M: f32 = 10.0;
+/// A log whose last valid speed is below this ends stopped (`goal_stop_speed_mps`), m/s.
+pub const LOG_STOPPED_SPEED_MPS: f32 = 0.5;
 /// Objects every world reserves room for at construction.
 pub const MIN_CAPACITY: usize = 128;
 /// Up to this many objects, collision uses a brute-force bounding-circle broadphase (faster
@@ -89,6 +91,9 @@ pub struct World {
     pub idm_ego: bool,
     /// Per agent: its goal (the ego's from the episode's init, which may have moved it).
     pub goal: Vec<[f32; 2]>,
+    /// Per agent: the highest speed at which its goal counts (`goal_stop_speed_mps`; infinite
+    /// where the rule is off or does not apply).
+    pub goal_speed_cap: Vec<f32>,
     pub done: Vec<bool>,
     pub events: Vec<StepEvents>,
     pub reward: Vec<f32>,
@@ -134,6 +139,7 @@ impl World {
             expert: Vec::new(),
             idm_ego: false,
             goal: Vec::new(),
+            goal_speed_cap: Vec::new(),
             done: Vec::new(),
             events: Vec::new(),
             reward: Vec::new(),
@@ -214,6 +220,7 @@ impl World {
         self.episode_return.reserve(num_objects.saturating_sub(self.episode_return.len()));
         self.goal_dist.reserve(num_objects.saturating_sub(self.goal_dist.len()));
         self.goal_dist0.reserve(num_objects.saturating_sub(self.goal_dist0.len()));
+        self.goal_speed_cap.reserve(num_objects.saturating_sub(self.goal_speed_cap.len()));
         self.grid.reserve(num_objects);
     }
 
@@ -331,9 +338,19 @@ impl World {
             c.invalidate();
         }
         self.goal.clear();
+        self.goal_speed_cap.clear();
         for a in 0..na {
             let j = self.agents[a] as usize;
             self.goal.push(if a == 0 { init.ego_goal } else { [o.goal_x[j], o.goal_y[j]] });
+            let own_goal = a != 0 || init.goal_moved_m == 0.0;
+            let cap = self.cfg.goal_stop_speed_mps;
+            let stops = cap > 0.0
+                && own_goal
+                && o.valid_span(j).is_some_and(|(_, last)| {
+                    let i = ObjectLogs::at(j, last);
+                    o.vx[i].hypot(o.vy[i]) < LOG_STOPPED_SPEED_MPS
+                });
+            self.goal_speed_cap.push(if stops { cap } else { f32::INFINITY });
         }
         for a in 0..na {
             let d = self.goal_distance(a);
@@ -545,20 +562,35 @@ impl World {
         }
     }
 
-    /// TTC shaping (`reward.ttc_violation` and `reward.ttc_first`, off by default): −w for
+    /// TTC shaping (`reward.ttc_violation`, `reward.ttc_first` and `reward.ttc_margin`, off
+    /// by default): −`ttc_margin` for every agent that drove this step and fails the TTC test
+    /// stretched to `ttc_margin_s`, and −w for
     /// every agent that drove this step and fails the TTC metric's test after it, the step
     /// that ended its episode included (the metric counts that step too: an ego that reaches
     /// its goal at speed, a few metres behind a stopped car, fails TTC there), and
     /// −`ttc_first` once, at its first such step of the episode.
     pub fn pay_ttc_shaping(&mut self) {
         let (w, first) = (self.cfg.reward.ttc_violation, self.cfg.reward.ttc_first);
-        if w == 0.0 && first == 0.0 {
+        let (w_margin, margin_s) = (self.cfg.reward.ttc_margin, self.cfg.reward.ttc_margin_s);
+        if w == 0.0 && first == 0.0 && w_margin == 0.0 {
             return;
         }
         for a in 0..self.agents.len() {
             // A done agent's events are cleared each step, so any event means it drove this one.
             let e = self.events[a];
             let drove = !self.done[a] || e.goal || e.off_road || e.collided_with.is_some();
+            if w_margin != 0.0 && drove {
+                // The stretched test tests a superset of the metric's projections: where it
+                // finds nothing, the metric's test would not either.
+                if !crate::metrics::ttc_hit_within(self, self.agents[a] as usize, margin_s) {
+                    continue;
+                }
+                self.reward[a] -= w_margin;
+                self.episode_return[a] -= w_margin;
+            }
+            if w == 0.0 && first == 0.0 {
+                continue;
+            }
             // With only `ttc_first`, an agent that has paid it owes nothing more: skip the test.
             let owes = w != 0.0 || !self.ttc_failed[a];
             if drove && owes && crate::metrics::ttc_hit(self, self.agents[a] as usize) {
@@ -810,7 +842,9 @@ impl World {
                     && outside_drivable_cached(&scene.map, [self.x[j], self.y[j]], &mut self.lane_cache[a]));
             self.was_off_road[a] = off_road;
             let (gx, gy) = (self.goal[a][0] - self.x[j], self.goal[a][1] - self.y[j]);
-            let goal = hit.is_none() && gx * gx + gy * gy < self.cfg.goal_radius_m * self.cfg.goal_radius_m;
+            let goal = hit.is_none()
+                && gx * gx + gy * gy < self.cfg.goal_radius_m * self.cfg.goal_radius_m
+                && self.speed[j] <= self.goal_speed_cap[a];
             let mut r = rw.per_step;
             if hit.is_some() {
                 r += rw.collision;
@@ -1152,10 +1186,11 @@ mod tests {
 
     #[test]
     fn ttc_shaping_pays_per_violating_step() {
-        // Ego at 10 m/s coasting into a car at 1 m/s 20 m ahead (a 15.5 m gap closing at 9 m/s):
-        // the TTC test fails once the gap is under 0.9 s · 9 m/s = 8.1 m, i.e. from about step
-        // 9 until the collision at step 18, that step included (the metric counts it), and each
-        // such step pays −0.1; the first pays −1.0 more with `ttc_first`.
+        // Ego at 10 m/s coasting into a car at 1 m/s, 20 m apart at log step 0: at the episode's
+        // start (log step 10) a 6.5 m gap closing at 9 m/s, under the 0.9 s · 9 m/s = 8.1 m at
+        // which the TTC test fails. It fails on every step until the collision at step 8, that
+        // step included (the metric counts it), and each such step pays −0.1; the first pays
+        // −1.0 more with `ttc_first`.
         let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(20.0, 0.0, 1.0)], 5.5));
         let shaped = RewardConfig { ttc_violation: 0.1, ..RewardConfig::default() };
         let once = RewardConfig { ttc_first: 1.0, ..shaped };
@@ -1196,5 +1231,116 @@ mod tests {
             w.step(&[keep]);
         }
         assert_eq!(w.episode_return[0], 0.5, "the goal only");
+    }
+
+    #[test]
+    fn ttc_margin_prices_the_approach_before_the_metric_fails() {
+        // Ego at 10 m/s coasting into a car at 1 m/s (4.5 m boxes): at the episode's start (log
+        // step 10) the ego is at x = 10 m and the car at 31 m, a 16.5 m gap closing at 9 m/s,
+        // 16.5 − 0.9k after step k. The metric's test (0.9 s) fails once the gap is under
+        // 8.1 m, from step 10 (7.5 m); stretched to 1.5 s it fails under 13.5 m, from step 4
+        // (12.9 m); both until the collision at step 19 (gap −0.6 m), that step included:
+        // 16 steps against 10. Each pays −0.05 on top of `ttc_violation`'s −0.1.
+        let scene = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(30.0, 0.0, 1.0)], 5.5));
+        let base = RewardConfig { ttc_violation: 0.1, ..RewardConfig::default() };
+        let margin = RewardConfig { ttc_margin: 0.05, ttc_margin_s: 1.5, ..base };
+        let world = |rw| {
+            World::new(SimConfig { reward: rw, ..SimConfig::default() }, &apply(&scene, &Perturbation::ZERO).unwrap())
+        };
+        let (mut w0, mut w) = (world(base), world(margin));
+        let keep = encode_action(0.0, 0.0);
+        let (mut margin_steps, mut metric_steps, mut first_margin) = (0, 0, None);
+        while !w.is_over() {
+            let drove = !w.done[0];
+            w0.step(&[keep]);
+            w.step(&[keep]);
+            if drove {
+                let (m, t) = (crate::metrics::ttc_hit_within(&w, 0, 1.5), crate::metrics::ttc_hit(&w, 0));
+                assert!(m || !t, "step {}: the metric's test fails where the stretched one passes", w.step_idx);
+                if m && first_margin.is_none() {
+                    first_margin = Some(w.step_idx);
+                }
+                margin_steps += m as usize;
+                metric_steps += t as usize;
+            }
+        }
+        assert!(w.events[0].collided_with.is_some() && w.step_idx == 19, "collision at step {}", w.step_idx);
+        assert_eq!(first_margin, Some(4), "the stretched test first fails at step 4");
+        assert_eq!((margin_steps, metric_steps), (16, 10), "steps 4..=19 and 10..=19");
+        let diff = w0.episode_return[0] - w.episode_return[0];
+        assert!((diff - 0.05 * 16.0).abs() < 1e-5, "{diff}");
+        // Following 3.5 m behind a car at its own speed never closes: nothing to pay, the goal
+        // alone.
+        let follow = compile(&straight_road(&[Car::at(0.0, 0.0, 10.0), Car::at(8.0, 0.0, 10.0)], 5.5));
+        let mut w = World::new(
+            SimConfig { reward: margin, ..SimConfig::default() },
+            &apply(&follow, &Perturbation::ZERO).unwrap(),
+        );
+        while !w.is_over() {
+            w.step(&[keep]);
+        }
+        assert_eq!(w.episode_return[0], 0.5, "the goal only");
+    }
+
+    #[test]
+    fn the_ttc_margin_horizon_is_checked() {
+        for h in [0.5, 3.5, f32::NAN] {
+            let c = SimConfig {
+                reward: RewardConfig { ttc_margin_s: h, ..RewardConfig::default() },
+                ..SimConfig::default()
+            };
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("reward.ttc_margin_s must be in [0.9, 3]"), "{e}");
+        }
+    }
+
+    /// Drive a scene's ego: hold the speed, but brake at −4 m/s² down to 2 m/s once the goal
+    /// is nearer than `brake_at_m`. The episode's goal flag, and the speed at its last step.
+    fn drive_to_goal(cfg: SimConfig, init: &EpisodeInit, brake_at_m: f32) -> (bool, f32) {
+        let mut w = World::new(cfg, init);
+        let (keep, brake) = (encode_action(0.0, 0.0), encode_action(-4.0, 0.0));
+        let mut goal = false;
+        while !w.is_over() {
+            let j = w.ego_obj();
+            let d = (w.goal[0][0] - w.x[j]).hypot(w.goal[0][1] - w.y[j]);
+            w.step(&[if d < brake_at_m && w.speed[j] > 2.0 { brake } else { keep }]);
+            goal |= w.events[0].goal;
+        }
+        (goal, w.speed[w.ego_obj()])
+    }
+
+    #[test]
+    fn a_goal_where_the_log_stops_counts_only_when_arriving_slowly() {
+        // The ego's log drives 10 m/s and stops dead at log step 50 (x = 50 m, its goal); the
+        // episode starts at step 10, x = 10 m, 40 m from the goal.
+        let mut file = straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5);
+        let ego = &mut file.objects[0];
+        for t in 0..crate::scene::LOG_STEPS {
+            ego.position[t].x = t.min(50) as f64;
+            ego.velocity[t] = [if t < 50 { 10.0 } else { 0.0 }, 0.0];
+        }
+        ego.goal = ego.position[crate::scene::LOG_STEPS - 1];
+        let init = apply(&compile(&file), &Perturbation::ZERO).unwrap();
+        let off = SimConfig::default();
+        let on = SimConfig { goal_stop_speed_mps: 3.0, ..off };
+        assert_eq!(World::new(on, &init).goal_speed_cap[0], 3.0);
+        // Holding 10 m/s it enters the 2 m radius at step 39 (x = 49 m): a goal without the
+        // rule; with it, it drives through at 10 m/s and never arrives.
+        assert_eq!(drive_to_goal(off, &init, 0.0), (true, 10.0));
+        assert!(!drive_to_goal(on, &init, 0.0).0, "arrived at 10 m/s behind a stop");
+        // Braking at −4 m/s² from 14.5 m out, 10 → 2 m/s takes 12 m (2 s): it enters the radius
+        // at 2 m/s, and the goal counts.
+        let (g, v) = drive_to_goal(on, &init, 14.5);
+        assert!(g && v <= 3.0, "goal {g} at {v} m/s");
+        // A goal moved by the reachable-goal rule is not the log's stop: any speed counts.
+        let moved = EpisodeInit { goal_moved_m: 1.0, ..init.clone() };
+        assert_eq!(World::new(on, &moved).goal_speed_cap[0], f32::INFINITY);
+        assert!(drive_to_goal(on, &moved, 0.0).0);
+        // A log that does not stop: any speed counts.
+        let moving = apply(&compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5)), &Perturbation::ZERO).unwrap();
+        assert_eq!(World::new(on, &moving).goal_speed_cap[0], f32::INFINITY);
+        assert!(drive_to_goal(on, &moving, 0.0).0);
+        let bad = SimConfig { goal_stop_speed_mps: -1.0, ..off };
+        assert!(bad.validate().unwrap_err().to_string().contains("goal_stop_speed_mps must be in [0, 50]"));
     }
 }
