@@ -62,6 +62,9 @@ enum Cmd {
         /// End the ego's episode when it goes off-road (as `sim.offroad_ends_episode`).
         #[arg(long)]
         offroad_ends_episode: bool,
+        /// Hardest braking of the ego, m/s² (as `sim.max_brake_mps2`; 4 is GPUDrive's grid).
+        #[arg(long, default_value_t = 4.0)]
+        max_brake: f32,
         /// Every controllable vehicle of every scene is the ego once (real scenes hold one
         /// sdc each); --episodes is then ignored.
         #[arg(long)]
@@ -198,6 +201,9 @@ struct BenchSim {
     /// End the ego's episode when it goes off-road.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     offroad_ends_episode: bool,
+    /// Hardest braking of the ego, m/s² (as `sim.max_brake_mps2`; 4 is GPUDrive's grid).
+    #[arg(long, default_value_t = 4.0)]
+    max_brake: f32,
 }
 
 #[derive(clap::Args, Debug)]
@@ -236,9 +242,10 @@ pub fn main() -> std::process::ExitCode {
             sample,
             traffic,
             offroad_ends_episode,
+            max_brake,
             all_egos,
         } => {
-            let sim = (traffic.as_str(), offroad_ends_episode);
+            let sim = (traffic.as_str(), offroad_ends_episode, max_brake);
             let what = match (scenes, perturbed) {
                 (Some(s), None) => EvalOn::Scenes { spec: s, episodes, all_egos },
                 (None, Some(p)) => EvalOn::Perturbed(p),
@@ -401,9 +408,9 @@ fn eval(
     obs: &str,
     threads: usize,
     sample: Option<u64>,
-    (traffic, offroad_ends_episode): (&str, bool),
+    (traffic, offroad_ends_episode, max_brake): (&str, bool, f32),
 ) -> Result<()> {
-    let (p, version, sim) = load_policy(policy, obs, (traffic, offroad_ends_episode))?;
+    let (p, version, sim) = load_policy(policy, obs, (traffic, offroad_ends_episode, max_brake))?;
     let (spec, starts) = on.starts()?;
     let report = crate::eval::evaluate_starts(&p, version, &spec, starts, sim, threads, sample)?;
     write_report(&report, out)
@@ -414,11 +421,11 @@ fn eval_driver(
     driver: &str,
     on: &EvalOn,
     out: Option<&std::path::Path>,
-    (traffic, offroad_ends_episode): (&str, bool),
+    (traffic, offroad_ends_episode, max_brake): (&str, bool, f32),
 ) -> Result<()> {
     use crate::eval::{Driver, evaluate_driver};
     let d = Driver::parse(driver).with_context(|| format!("unknown --driver {driver:?} (log | idm)"))?;
-    let sim = eval_sim(traffic, offroad_ends_episode)?;
+    let sim = eval_sim(traffic, offroad_ends_episode, max_brake)?;
     let (spec, starts) = on.starts()?;
     let report = evaluate_driver(d, &spec, &starts, sim)?;
     write_report(&report, out)
@@ -438,9 +445,9 @@ fn write_report(report: &crate::eval::EvalReport, out: Option<&std::path::Path>)
 fn load_policy(
     policy: &std::path::Path,
     obs: &str,
-    (traffic, offroad_ends_episode): (&str, bool),
+    (traffic, offroad_ends_episode, max_brake): (&str, bool, f32),
 ) -> Result<(Policy, u64, tpsp_sim::SimConfig)> {
-    let base = eval_sim(traffic, offroad_ends_episode)?;
+    let base = eval_sim(traffic, offroad_ends_episode, max_brake)?;
     let layout =
         tpsp_sim::ObsLayout::preset(obs).with_context(|| format!("unknown --obs {obs:?} (default | gpudrive)"))?;
     let bytes = std::fs::read(policy).with_context(|| format!("reading {}", policy.display()))?;
@@ -450,11 +457,14 @@ fn load_policy(
     Ok((p, meta.policy_version, sim))
 }
 
-/// The evaluation world of `--traffic` and `--offroad-ends-episode` (the rest built in).
-fn eval_sim(traffic: &str, offroad_ends_episode: bool) -> Result<tpsp_sim::SimConfig> {
+/// The evaluation world of `--traffic`, `--offroad-ends-episode` and `--max-brake` (the rest
+/// built in).
+fn eval_sim(traffic: &str, offroad_ends_episode: bool, max_brake: f32) -> Result<tpsp_sim::SimConfig> {
     let traffic =
         tpsp_sim::Traffic::parse(traffic).with_context(|| format!("unknown --traffic {traffic:?} (log | reactive)"))?;
-    Ok(tpsp_sim::SimConfig { traffic, offroad_ends_episode, ..Default::default() })
+    let sim = tpsp_sim::SimConfig { traffic, offroad_ends_episode, max_brake_mps2: max_brake, ..Default::default() };
+    sim.validate().map_err(|e| anyhow::anyhow!("--max-brake: {e}"))?;
+    Ok(sim)
 }
 
 /// The stage-1 starts of a generated source: one unperturbed episode per scene.
@@ -471,7 +481,7 @@ fn bench(
 ) -> Result<()> {
     use crate::bench;
     let threads = args.threads;
-    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
+    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode, args.max_brake))?;
     let bytes = std::fs::read(stage2).with_context(|| format!("reading the stage-2 set {}", stage2.display()))?;
     let hash = bench::content_hash(&bytes);
     let text = String::from_utf8(bytes).with_context(|| format!("{}: not UTF-8", stage2.display()))?;
@@ -541,7 +551,7 @@ fn stage2_search(
 ) -> Result<()> {
     use crate::bench;
     let threads = args.threads;
-    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
+    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode, args.max_brake))?;
     let source = SceneSource::parse(scenes)?;
     let list: Vec<(String, std::sync::Arc<tpsp_sim::scene::Scene>)> =
         (0..source.len()).map(|i| Ok((source.id(i)?, source.get(i)?))).collect::<Result<_>>()?;
@@ -598,7 +608,8 @@ fn trace(
     rewards: Option<&std::path::Path>,
     args: &BenchSim,
 ) -> Result<()> {
-    let (p, version, mut sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
+    let (p, version, mut sim) =
+        load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode, args.max_brake))?;
     if let Some(path) = rewards {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         sim.reward = RunConfig::from_layers(&[&text], &[]).with_context(|| format!("{}", path.display()))?.sim.reward;
@@ -619,7 +630,7 @@ fn render(
     out: &std::path::Path,
     args: &BenchSim,
 ) -> Result<()> {
-    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode))?;
+    let (p, version, sim) = load_policy(policy, &args.obs, (&args.traffic, args.offroad_ends_episode, args.max_brake))?;
     let text = std::fs::read_to_string(z).with_context(|| format!("reading {}", z.display()))?;
     let zz: Perturbation =
         serde_json::from_str(&text).with_context(|| format!("{}: not a valid perturbation", z.display()))?;

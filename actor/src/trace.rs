@@ -10,7 +10,7 @@ use tpsp_sim::perturb::{EpisodeInit, Perturbation, apply};
 use tpsp_sim::rng::Rng;
 use tpsp_sim::scene::Scene;
 use tpsp_sim::vec_env::{EpisodeStart, VecEnv};
-use tpsp_sim::world::dynamics::{NUM_ACCEL, NUM_STEER, accel_of, steer_of};
+use tpsp_sim::world::dynamics::{NUM_ACCEL, NUM_STEER, accel_of_with, steer_of};
 use tpsp_sim::{Control, SimConfig};
 
 /// One step of a traced episode, before the action is applied.
@@ -41,18 +41,21 @@ pub struct Trace {
     pub goal: bool,
     pub collided: bool,
     pub off_road: bool,
+    /// The lowest acceleration bin's braking (m/s²; `sim.max_brake_mps2`).
+    pub max_brake: f32,
 }
 
 /// The marginal over acceleration bins of one row of the 91 joint logits
-/// (index = accel_idx·13 + steer_idx), and its mean acceleration.
-pub fn accel_marginal(logits: &[f32]) -> ([f32; NUM_ACCEL], f32) {
+/// (index = accel_idx·13 + steer_idx), and its mean acceleration (the lowest bin braking at
+/// `max_brake` m/s²).
+pub fn accel_marginal(logits: &[f32], max_brake: f32) -> ([f32; NUM_ACCEL], f32) {
     let m = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let z: f32 = logits.iter().map(|l| (l - m).exp()).sum();
     let mut p = [0f32; NUM_ACCEL];
     for (i, l) in logits.iter().enumerate() {
         p[i / NUM_STEER] += (l - m).exp() / z;
     }
-    let mean = p.iter().enumerate().map(|(i, q)| q * accel_of(i)).sum();
+    let mean = p.iter().enumerate().map(|(i, q)| q * accel_of_with(i, max_brake)).sum();
     (p, mean)
 }
 
@@ -68,7 +71,7 @@ pub fn trace(policy: &Policy, init: &EpisodeInit, sim: SimConfig, sample: Option
     loop {
         let out = policy.forward_detached(&Tensor::from_slice(&venv.obs, (1, d), policy.device())?)?;
         let logits: Vec<f32> = out.logits.flatten_all()?.to_vec1()?;
-        let (p_accel, mean_accel) = accel_marginal(&logits);
+        let (p_accel, mean_accel) = accel_marginal(&logits, sim.max_brake_mps2);
         match rng.as_mut() {
             Some(rng) => policy.act(&venv.obs, 1, rng, &mut a, &mut lp, &mut v)?,
             None => policy.act_greedy(&venv.obs, 1, &mut a, &mut lp, &mut v)?,
@@ -81,7 +84,7 @@ pub fn trace(policy: &Policy, init: &EpisodeInit, sim: SimConfig, sample: Option
             step: w.step_idx,
             speed: w.speed[j],
             goal_dist: (g[0] - w.x[j]).hypot(g[1] - w.y[j]),
-            accel: accel_of(idx / NUM_STEER),
+            accel: accel_of_with(idx / NUM_STEER, sim.max_brake_mps2),
             steer: steer_of(idx % NUM_STEER),
             p_accel,
             mean_accel,
@@ -94,7 +97,8 @@ pub fn trace(policy: &Policy, init: &EpisodeInit, sim: SimConfig, sample: Option
             last.reward = venv.rewards[0];
         }
         if let Some(f) = venv.finished.first() {
-            return Ok(Trace { steps, length: f.length, goal: f.goal, collided: f.collided, off_road: f.off_road });
+            let (length, goal, collided, off_road) = (f.length, f.goal, f.collided, f.off_road);
+            return Ok(Trace { steps, length, goal, collided, off_road, max_brake: sim.max_brake_mps2 });
         }
     }
 }
@@ -106,8 +110,9 @@ pub fn start_of(scene: &std::sync::Arc<Scene>) -> anyhow::Result<EpisodeInit> {
 
 /// The trace as a table, one line per step, and how the episode ended.
 pub fn table(t: &Trace) -> String {
-    let mut s = String::from(
-        "step  speed  to goal   accel  steer   π(accel bin): -4.0 -2.7 -1.3  0.0 +1.3 +2.7 +4.0   mean   value  ttc  reward\n",
+    let mut s = format!(
+        "step  speed  to goal   accel  steer   π(accel bin): {:4.1} -2.7 -1.3  0.0 +1.3 +2.7 +4.0   mean   value  ttc  reward\n",
+        -t.max_brake
     );
     for st in &t.steps {
         let p: Vec<String> = st.p_accel.iter().map(|q| format!("{q:4.2}")).collect();
@@ -142,12 +147,15 @@ mod tests {
         for s in 0..NUM_STEER {
             l[6 * NUM_STEER + s] = 3f32.ln();
         }
-        let (p, mean) = accel_marginal(&l);
+        let (p, mean) = accel_marginal(&l, 4.0);
         assert!((p[6] - 1.0 / 3.0).abs() < 1e-6 && (p[0] - 1.0 / 9.0).abs() < 1e-6, "{p:?}");
         assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         // Bins 0..5 are −4, −8/3, −4/3, 0, 4/3, 8/3: their sum is −4, so the mean is
         // (−4)/9 + 4/3 = 8/9 m/s².
         assert!((mean - 8.0 / 9.0).abs() < 1e-5, "{mean}");
+        // With the lowest bin braking at 8 m/s², its 1/9 moves the mean by −4/9.
+        let (_, mean8) = accel_marginal(&l, 8.0);
+        assert!((mean8 - 4.0 / 9.0).abs() < 1e-5, "{mean8}");
     }
 
     #[test]

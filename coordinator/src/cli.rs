@@ -72,6 +72,9 @@ enum Cmd {
         /// End the ego's episode when it goes off-road (use the run's `sim.offroad_ends_episode`).
         #[arg(long)]
         offroad_ends_episode: bool,
+        /// Hardest braking of the ego, m/s² (use the run's `sim.max_brake_mps2`).
+        #[arg(long, default_value_t = 4.0)]
+        max_brake: f32,
         /// Every controllable vehicle of every scene is the ego once (--episodes is ignored).
         #[arg(long)]
         all_egos: bool,
@@ -211,7 +214,7 @@ fn run() -> Result<()> {
         }
         Cmd::Stats { addr, watch, json } => rt.block_on(stats(addr, watch, json)),
         Cmd::Health { addr, service } => rt.block_on(health(&addr, &service)),
-        Cmd::Eval { policy, scenes, episodes, out, sample, traffic, offroad_ends_episode, all_egos } => {
+        Cmd::Eval { policy, scenes, episodes, out, sample, traffic, offroad_ends_episode, max_brake, all_egos } => {
             let out = out.unwrap_or_else(|| {
                 policy.with_file_name(format!(
                     "eval-{}.json",
@@ -224,7 +227,7 @@ fn run() -> Result<()> {
                 episodes,
                 &out,
                 sample,
-                &EvalSim { traffic: &traffic, offroad_ends_episode, all_egos },
+                &EvalSim { traffic: &traffic, offroad_ends_episode, max_brake_mps2: max_brake, all_egos },
                 false,
             )
         }

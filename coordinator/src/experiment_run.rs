@@ -306,6 +306,7 @@ fn scene_renders(cells: &[experiment::Cell], out: &Path) -> Result<()> {
             .arg(run.join(format!("checkpoints/policy-v{v}.safetensors")))
             .args(["--scene", &e.scene_id, "--note", &note, "--traffic", cfg.sim.traffic.as_str()])
             .args(["--offroad-ends-episode", if cfg.sim.offroad_ends_episode { "true" } else { "false" }])
+            .args(["--max-brake", &cfg.sim.max_brake_mps2.to_string()])
             .arg("--z")
             .arg(&zfile)
             .arg("--out")

@@ -601,6 +601,7 @@ pub(crate) fn eval_summary(eval: &Path) -> String {
 pub(crate) struct EvalSim<'a> {
     pub(crate) traffic: &'a str,
     pub(crate) offroad_ends_episode: bool,
+    pub(crate) max_brake_mps2: f32,
     pub(crate) all_egos: bool,
 }
 
@@ -609,6 +610,7 @@ impl EvalSim<'_> {
         EvalSim {
             traffic: cfg.sim.traffic.as_str(),
             offroad_ends_episode: cfg.sim.offroad_ends_episode,
+            max_brake_mps2: cfg.sim.max_brake_mps2,
             all_egos: false,
         }
     }
@@ -666,6 +668,7 @@ pub(crate) fn eval_command(scenes: &str, episodes: usize, out: &Path, sim: &Eval
     if sim.offroad_ends_episode {
         cmd.arg("--offroad-ends-episode");
     }
+    cmd.args(["--max-brake", &sim.max_brake_mps2.to_string()]);
     if sim.all_egos {
         cmd.arg("--all-egos");
     }
@@ -687,6 +690,7 @@ pub(crate) fn run_bench(policy: &Path, cfg: &RunConfig, stage2: &Path, scenes: &
     cmd.args(["bench", "--policy"]).arg(policy).arg("--stage2").arg(stage2);
     cmd.args(["--scenes", scenes, "--traffic", cfg.sim.traffic.as_str()]);
     cmd.args(["--offroad-ends-episode", if cfg.sim.offroad_ends_episode { "true" } else { "false" }]);
+    cmd.args(["--max-brake", &cfg.sim.max_brake_mps2.to_string()]);
     cmd.arg("--out").arg(out);
     let status = cmd.status().with_context(|| format!("starting {}", actor.display()))?;
     if !status.success() {

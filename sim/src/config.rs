@@ -221,6 +221,12 @@ pub struct SimConfig {
     /// hit a road edge (default false: the paper's reading, −0.75 every off-road step). When
     /// true, the off-road penalty is paid once, at the step the agent leaves the road.
     pub offroad_ends_episode: bool,
+    /// Hardest braking of a controlled agent, m/s² (default 4: GPUDrive's ±4 grid): the
+    /// lowest acceleration bin brakes at −this, the other bins stay on the grid
+    /// (−8/3 … +4). The lead of the car-following family brakes at 5–7 m/s², the scenes'
+    /// expert plans with up to 7.5 and reactive traffic brakes at up to 8; a policy held to
+    /// 4 must keep gaps that its log does not and arrives late.
+    pub max_brake_mps2: f32,
     /// Where an agent's log ends stopped (below 0.5 m/s at its last valid step) and its goal is
     /// the scene's own (not moved by `reachable_goal`), the goal counts only at a speed of at
     /// most this, m/s (default 0: off, any speed). A logged driver that stops there stops
@@ -269,6 +275,7 @@ impl SimConfig {
         goal_radius_m: crate::world::GOAL_RADIUS_M,
         traffic: Traffic::Log,
         offroad_ends_episode: false,
+        max_brake_mps2: crate::world::dynamics::MAX_ACCEL_MPS2,
         goal_stop_speed_mps: 0.0,
         reward: RewardConfig::DEFAULT,
         spawn_clearance_m: ObsLayout::RADIUS_M,
@@ -318,6 +325,10 @@ impl SimConfig {
             if !v.is_finite() {
                 errs.push(format!("{k} must be finite, got {v}"));
             }
+        }
+        let b = self.max_brake_mps2;
+        if !(b.is_finite() && (crate::world::dynamics::MAX_ACCEL_MPS2..=12.0).contains(&b)) {
+            errs.push(format!("max_brake_mps2 must be in [4, 12], got {b}"));
         }
         let v = self.goal_stop_speed_mps;
         if !(v.is_finite() && (0.0..=50.0).contains(&v)) {

@@ -24,6 +24,13 @@ pub fn accel_of(i: usize) -> f32 {
     -MAX_ACCEL_MPS2 + 2.0 * MAX_ACCEL_MPS2 * i as f32 / (NUM_ACCEL - 1) as f32
 }
 
+/// Acceleration of accel bin `i` when the lowest bin brakes at `max_brake` m/s²
+/// (`sim.max_brake_mps2`; at [`MAX_ACCEL_MPS2`] this is [`accel_of`]).
+#[inline]
+pub fn accel_of_with(i: usize, max_brake: f32) -> f32 {
+    if i == 0 { -max_brake } else { accel_of(i) }
+}
+
 /// (accel m/s², steering rad) of an action index; out-of-range indices clamp to the last.
 #[inline]
 pub fn decode_action(a: u16) -> (f32, f32) {

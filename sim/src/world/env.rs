@@ -638,6 +638,8 @@ impl World {
                 continue;
             }
             let (acc, steer) = decode_action(actions.get(a).copied().unwrap_or(0));
+            // The lowest bin brakes at `max_brake_mps2` (−4 on GPUDrive's grid).
+            let acc = if acc <= -super::dynamics::MAX_ACCEL_MPS2 { -self.cfg.max_brake_mps2 } else { acc };
             let w_acc = self.cfg.reward.accel;
             if w_acc != 0.0 {
                 // The control cost of this step's action, paid with the step's other rewards.
@@ -1342,5 +1344,36 @@ mod tests {
         assert!(drive_to_goal(on, &moving, 0.0).0);
         let bad = SimConfig { goal_stop_speed_mps: -1.0, ..off };
         assert!(bad.validate().unwrap_err().to_string().contains("goal_stop_speed_mps must be in [0, 50]"));
+    }
+
+    #[test]
+    fn the_lowest_accel_bin_brakes_at_max_brake() {
+        // 10 m/s on an empty road, one step of the lowest bin: −4 m/s² on GPUDrive's grid
+        // (9.6 m/s after 0.1 s), −8 with `max_brake_mps2 = 8` (9.2 m/s); the acceleration cost
+        // prices what was driven: 0.02 · (8/4)² = 0.08. The other bins keep the grid.
+        let init = apply(&compile(&straight_road(&[Car::at(0.0, 0.0, 10.0)], 5.5)), &Perturbation::ZERO).unwrap();
+        let hard = encode_action(-4.0, 0.0);
+        let mut w4 = World::new(SimConfig::default(), &init);
+        let rw = RewardConfig { accel: 0.02, ..RewardConfig::default() };
+        let mut w8 = World::new(SimConfig { max_brake_mps2: 8.0, reward: rw, ..SimConfig::default() }, &init);
+        w4.step(&[hard]);
+        w8.step(&[hard]);
+        let j = w4.ego_obj();
+        assert!(
+            (w4.speed[j] - 9.6).abs() < 1e-5 && (w8.speed[j] - 9.2).abs() < 1e-5,
+            "{} {}",
+            w4.speed[j],
+            w8.speed[j]
+        );
+        assert!((w8.reward[0] + 0.08).abs() < 1e-6, "{}", w8.reward[0]);
+        let mut g = World::new(SimConfig { max_brake_mps2: 8.0, ..SimConfig::default() }, &init);
+        g.step(&[encode_action(-8.0 / 3.0, 0.0)]);
+        assert!((g.speed[j] - (10.0 - 0.8 / 3.0)).abs() < 1e-5, "{}", g.speed[j]);
+        assert_eq!(crate::world::dynamics::accel_of_with(0, 8.0), -8.0);
+        assert_eq!(crate::world::dynamics::accel_of_with(1, 8.0), crate::world::dynamics::accel_of(1));
+        for b in [3.0, 13.0, f32::NAN] {
+            let e = SimConfig { max_brake_mps2: b, ..SimConfig::default() }.validate().unwrap_err().to_string();
+            assert!(e.contains("max_brake_mps2 must be in [4, 12]"), "{e}");
+        }
     }
 }
