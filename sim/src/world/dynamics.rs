@@ -38,6 +38,14 @@ pub fn decode_action(a: u16) -> (f32, f32) {
     (accel_of(a / NUM_STEER), steer_of(a % NUM_STEER))
 }
 
+/// [`decode_action`] with the lowest acceleration bin braking at `max_brake` m/s²
+/// (`sim.max_brake_mps2`; see [`accel_of_with`]).
+#[inline]
+pub fn decode_action_with(a: u16, max_brake: f32) -> (f32, f32) {
+    let a = (a as usize).min(NUM_ACTIONS - 1);
+    (accel_of_with(a / NUM_STEER, max_brake), steer_of(a % NUM_STEER))
+}
+
 /// The action index nearest to (accel, steer).
 pub fn encode_action(accel: f32, steer: f32) -> u16 {
     let ai = (((accel + MAX_ACCEL_MPS2) / (2.0 * MAX_ACCEL_MPS2) * (NUM_ACCEL - 1) as f32).round() as i64)

@@ -6,7 +6,7 @@
 //! After warm-up neither allocates: buffers only grow to the largest scene seen.
 
 use super::collision::{DynamicGrid, LaneCache, outside_drivable_cached, touches_edge};
-use super::dynamics::{KinState, bicycle_step, decode_action};
+use super::dynamics::{KinState, bicycle_step, decode_action_with};
 use super::replay::{log_at, replay, warped_log_step};
 use super::traffic::{Bodies, advance_along_log, nearest_leader, reactive_accel};
 use crate::config::{Control, SimConfig, Traffic};
@@ -637,9 +637,8 @@ impl World {
                 }
                 continue;
             }
-            let (acc, steer) = decode_action(actions.get(a).copied().unwrap_or(0));
             // The lowest bin brakes at `max_brake_mps2` (−4 on GPUDrive's grid).
-            let acc = if acc <= -super::dynamics::MAX_ACCEL_MPS2 { -self.cfg.max_brake_mps2 } else { acc };
+            let (acc, steer) = decode_action_with(actions.get(a).copied().unwrap_or(0), self.cfg.max_brake_mps2);
             let w_acc = self.cfg.reward.accel;
             if w_acc != 0.0 {
                 // The control cost of this step's action, paid with the step's other rewards.
