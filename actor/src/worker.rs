@@ -313,6 +313,7 @@ pub fn run(args: &WorkerArgs, phases: &telemetry::PhaseTimes) -> Result<()> {
                 // Scene prefetch: keeps the sim loop's queue full, loading scenes here.
                 let mut sc = client.clone();
                 let sim_cfg = cfg.sim;
+                let mut waiting_said = false;
                 while !stop.load(Ordering::SeqCst) {
                     let policy_version = cur_version.load(Ordering::SeqCst);
                     let worker_id = member.load(Ordering::SeqCst);
@@ -321,6 +322,16 @@ pub fn run(args: &WorkerArgs, phases: &telemetry::PhaseTimes) -> Result<()> {
                         .await;
                     let scenes = match reply {
                         Ok(r) => r.into_inner().scenes,
+                        // A coordinator that waits for its topology's quorum answers
+                        // UNAVAILABLE until the run starts: said once, not every retry.
+                        Err(e) if tpsp_proto::convert::is_not_started(&e) => {
+                            if !waiting_said {
+                                tracing::info!("waiting for the run to start: {}", e.message());
+                                waiting_said = true;
+                            }
+                            tokio::time::sleep(Duration::from_millis(500)).await;
+                            continue;
+                        }
                         Err(e) => {
                             tracing::warn!("sample_scenes: {e}");
                             tokio::time::sleep(Duration::from_millis(500)).await;
@@ -402,6 +413,11 @@ pub fn run(args: &WorkerArgs, phases: &telemetry::PhaseTimes) -> Result<()> {
     venv.set_threat_config(cfg.perturber.threat);
     let chunk = ChunkLayout::new(num_envs, num_steps, layout.dim())?;
     let mut sink = open_sink(transport, session.run_id(), args.id, &chunk, &rt, relay_addr, member.clone())?;
+    // The next heartbeat tells the coordinator (`coordinator stats`), `auto` resolved.
+    session.set_transport(match sink {
+        Sink::Shm(_) => "shm",
+        Sink::Relay(_) => "grpc",
+    });
     let mut finished = Vec::new();
     let (mut seq, t_start) = (0u64, Instant::now());
     while !stop.load(Ordering::SeqCst) && !tpsp_proto::shm::termination_requested() {

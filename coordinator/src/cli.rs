@@ -43,6 +43,14 @@ enum Cmd {
         /// Serve only: spawn nothing and wait for workers started elsewhere.
         #[arg(long)]
         serve_only: bool,
+        /// With --serve-only: the topology (deploy/topologies/*.toml) whose workers to wait for;
+        /// the run starts when its quorum has joined, or after the timeout with whoever has.
+        #[arg(long, requires = "serve_only", value_name = "FILE")]
+        topology: Option<PathBuf>,
+        /// With --topology: seconds to wait for the quorum (default: the file's
+        /// quorum.timeout_s, else 300).
+        #[arg(long, requires = "topology", value_name = "SECS")]
+        quorum_timeout_s: Option<f64>,
         /// Listen address (overrides coordinator.addr; port 0 picks a free port).
         #[arg(long)]
         addr: Option<SocketAddr>,
@@ -209,8 +217,9 @@ fn run() -> Result<()> {
     let rt =
         tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().thread_name("coord-rt").build()?;
     match cli.cmd {
-        Cmd::Up { config, sets, env_steps, run_dir, resume, serve_only, addr, no_eval } => {
-            rt.block_on(up(config, sets, env_steps, run_dir, resume, serve_only, addr, no_eval))
+        Cmd::Up { config, sets, env_steps, run_dir, resume, serve_only, topology, quorum_timeout_s, addr, no_eval } => {
+            let serve = crate::up::Serve { only: serve_only, topology, quorum_timeout_s };
+            rt.block_on(up(config, sets, env_steps, run_dir, resume, serve, addr, no_eval))
         }
         Cmd::Stats { addr, watch, json } => rt.block_on(stats(addr, watch, json)),
         Cmd::Health { addr, service } => rt.block_on(health(&addr, &service)),
@@ -298,6 +307,43 @@ async fn health(addr: &str, service: &str) -> Result<()> {
     Ok(())
 }
 
+/// One line per worker, sorted by role then name: where it runs (the host it named, and the
+/// address its Join came from) and how it moves trajectories.
+pub(crate) fn worker_table(workers: &[v1::WorkerInfo]) -> String {
+    let mut w: Vec<&v1::WorkerInfo> = workers.iter().collect();
+    w.sort_by_key(|a| (a.role, natural_key(&a.name)));
+    let dash = |s: &str| if s.is_empty() { "-".to_string() } else { s.to_string() };
+    let mut out = format!(
+        "  {:<14} {:<10} {:<28} {:<22} {:<9} {:>9}\n",
+        "worker", "role", "host", "peer", "transport", "last seen"
+    );
+    for x in w {
+        let role = match v1::Role::try_from(x.role) {
+            Ok(v1::Role::Actor) => "actor",
+            Ok(v1::Role::Learner) => "learner",
+            Ok(v1::Role::Perturber) => "perturber",
+            _ => "?",
+        };
+        out += &format!(
+            "  {:<14} {:<10} {:<28} {:<22} {:<9} {:>7} ms\n",
+            x.name,
+            role,
+            dash(&x.host),
+            dash(&x.peer),
+            dash(&x.transport),
+            x.last_seen_ms
+        );
+    }
+    out
+}
+
+/// "actor-10" after "actor-9": the name's trailing number compared as a number.
+fn natural_key(name: &str) -> (String, u64) {
+    let digits = name.len() - name.trim_end_matches(|c: char| c.is_ascii_digit()).len();
+    let (stem, num) = name.split_at(name.len() - digits);
+    (stem.to_string(), num.parse().unwrap_or(0))
+}
+
 async fn stats(addr: String, watch: bool, json: bool) -> Result<()> {
     // The roles' own client: TLS and the token from the environment, as they have them.
     let mut client = tpsp_proto::client::connect(&addr, Duration::from_secs(5))
@@ -306,7 +352,8 @@ async fn stats(addr: String, watch: bool, json: bool) -> Result<()> {
     loop {
         let s = client.get_stats(v1::GetStatsRequest {}).await?.into_inner();
         if json {
-            let workers: Vec<_> = s.workers.iter().map(|w| serde_json::json!({"worker_id": w.worker_id, "role": w.role, "name": w.name, "last_seen_ms": w.last_seen_ms})).collect();
+            let workers: Vec<_> = s.workers.iter().map(|w| serde_json::json!({"worker_id": w.worker_id, "role": w.role, "name": w.name, "last_seen_ms": w.last_seen_ms,
+                "host": w.host, "transport": w.transport, "peer": w.peer})).collect();
             println!(
                 "{}",
                 serde_json::json!({"run_id": s.run_id, "policy_version": s.policy_version, "env_steps": s.env_steps, "km": s.km, "sps": s.sps, "episodes": s.episodes,
@@ -358,6 +405,9 @@ async fn stats(addr: String, watch: bool, json: bool) -> Result<()> {
                     t(2)
                 );
                 println!("  Δξ histogram over [-1, 1]: {:?}", p.delta_xi_hist);
+            }
+            if !watch {
+                print!("{}", worker_table(&s.workers));
             }
         }
         if !watch {

@@ -26,4 +26,5 @@ pub mod service;
 pub mod state;
 pub mod status;
 pub mod supervisor;
+pub mod topology;
 pub mod up;

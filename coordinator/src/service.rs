@@ -77,6 +77,8 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
         let id = c.join(info.role.into(), info.name.clone(), info.advertise_addr.clone())?;
         if let Some(m) = c.members.get_mut(&id) {
             m.peer = peer;
+            m.host = info.host.clone();
+            m.transport = info.transport.clone();
         }
         tracing::info!(worker_id = id, role = ?info.role, name = %info.name, "joined");
         Ok(Response::new(v1::JoinReply {
@@ -90,10 +92,17 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
 
     async fn heartbeat(&self, req: Request<v1::HeartbeatRequest>) -> Result<Response<v1::HeartbeatReply>, Status> {
         self.authorize(&req)?;
-        let id = req.into_inner().worker_id;
+        let r = req.into_inner();
+        let id = r.worker_id;
+        let transport = tpsp_proto::convert::check_transport(&r.transport)?;
         let mut c = self.core();
         if !c.heartbeat(id) {
             return Err(Status::not_found(format!("worker_id: {id} is not a member (lease lapsed?); join again")));
+        }
+        if let Some(t) = transport
+            && let Some(m) = c.members.get_mut(&id)
+        {
+            m.transport = Some(t);
         }
         Ok(Response::new(v1::HeartbeatReply {
             lease_ms: c.cfg.coordinator.lease_ms,
@@ -211,8 +220,12 @@ impl v1::coordinator_server::Coordinator for CoordinatorService {
     ) -> Result<Response<v1::SampleScenesReply>, Status> {
         self.authorize(&req)?;
         let r = SampleRequest::try_from(req.into_inner())?;
-        self.core().check_member(r.worker_id, v1::Role::Actor).map_err(member_status)?;
-        let scenes = self.core().sample(r.count).map_err(Status::internal)?;
+        let mut c = self.core();
+        c.check_member(r.worker_id, v1::Role::Actor).map_err(member_status)?;
+        if let Some(why) = &c.hold {
+            return Err(tpsp_proto::convert::not_started(why));
+        }
+        let scenes = c.sample(r.count).map_err(Status::internal)?;
         Ok(Response::new(v1::SampleScenesReply { scenes }))
     }
 

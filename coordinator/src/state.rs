@@ -28,6 +28,10 @@ pub struct Member {
     pub joined: Instant,
     /// The address a perturber serves on (its Join's `advertise_addr`).
     pub addr: Option<String>,
+    /// The host the worker named in its Join.
+    pub host: Option<String>,
+    /// The transport it named in its Join or its last heartbeat.
+    pub transport: Option<String>,
 }
 
 /// Why a caller may not make a call (see [`Core::check_member`]).
@@ -229,6 +233,9 @@ pub struct Core {
     /// The clock of the λ and p_B schedules when `buffer.gate_goal_rate` is set
     /// ([`crate::gate`]); without it they follow env steps.
     pub gate: Option<crate::gate::ScheduleGate>,
+    /// Why the run has not started yet (`coordinator up --topology` waiting for its quorum):
+    /// while set, `SampleScenes` answers UNAVAILABLE with it, so no actor collects.
+    pub hold: Option<String>,
 }
 
 /// The most points [`History`] keeps.
@@ -293,6 +300,7 @@ impl Core {
             buffer: None,
             buffer_log: None,
             perturber_addr: None,
+            hold: None,
             learner_relay_addr: None,
             perturber_stats: None,
             join_limiter: crate::limits::JoinLimiter::default(),
@@ -411,7 +419,10 @@ impl Core {
         let id = self.next_worker;
         self.next_worker += 1;
         let now = Instant::now();
-        self.members.insert(id, Member { role, name, last_seen: now, peer: None, joined: now, addr });
+        self.members.insert(
+            id,
+            Member { role, name, last_seen: now, peer: None, joined: now, addr, host: None, transport: None },
+        );
         self.refresh_perturber_addr();
         Ok(id)
     }
@@ -677,6 +688,15 @@ impl Core {
         }
     }
 
+    /// Start the held run (see [`Core::hold`]): its clocks (elapsed time, the version's pace)
+    /// start now, not when the coordinator did.
+    pub fn release(&mut self) {
+        if self.hold.take().is_some() {
+            self.started = Instant::now();
+            self.version_started = Instant::now();
+        }
+    }
+
     /// Has the run reached its step budget?
     pub fn budget_reached(&self) -> bool {
         self.env_steps >= self.cfg.run.env_steps
@@ -710,6 +730,9 @@ impl Core {
                     role: m.role as i32,
                     name: m.name.clone(),
                     last_seen_ms: m.last_seen.elapsed().as_millis() as u64,
+                    host: m.host.clone().unwrap_or_default(),
+                    transport: m.transport.clone().unwrap_or_default(),
+                    peer: m.peer.clone().unwrap_or_default(),
                 })
                 .collect(),
             elapsed_s: self.started.elapsed().as_secs_f64(),

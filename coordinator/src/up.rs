@@ -79,6 +79,18 @@ pub(crate) fn resolve_config(
     Ok(RunConfig::from_layers(&refs, &sets)?)
 }
 
+/// How `coordinator up` serves: spawning its workers, or (`only`) waiting for workers started
+/// elsewhere, for the ones a topology names when it has one.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Serve {
+    pub only: bool,
+    pub topology: Option<PathBuf>,
+    pub quorum_timeout_s: Option<f64>,
+}
+
+/// How often the wait for a topology's quorum says where it stands.
+const QUORUM_SAY_EVERY: Duration = Duration::from_secs(10);
+
 #[allow(clippy::too_many_arguments)]
 pub(crate) async fn up(
     config: Option<PathBuf>,
@@ -86,11 +98,28 @@ pub(crate) async fn up(
     env_steps: Option<u64>,
     run_dir: Option<PathBuf>,
     resume: Option<PathBuf>,
-    serve_only: bool,
+    serve: Serve,
     addr: Option<SocketAddr>,
     no_eval: bool,
 ) -> Result<()> {
+    let serve_only = serve.only;
     let mut cfg = resolve_config(config.as_deref(), resume.as_deref(), sets, env_steps)?;
+    let topology = match &serve.topology {
+        Some(path) => {
+            let timeout = match serve.quorum_timeout_s {
+                Some(s) if !(s.is_finite() && (0.0..=86_400.0).contains(&s)) => {
+                    bail!("--quorum-timeout-s: must be in 0..=86400 seconds, got {s}")
+                }
+                s => s.map(Duration::from_secs_f64),
+            };
+            let mut t = crate::topology::Topology::load(path)?.with_timeout(timeout);
+            for note in t.check_run(&cfg)? {
+                eprintln!("coordinator: {note}");
+            }
+            Some(t)
+        }
+        None => None,
+    };
     if let Some(a) = addr {
         cfg.coordinator.addr = a.to_string();
     }
@@ -190,6 +219,19 @@ pub(crate) async fn up(
         });
     }
 
+    let mut quorum = topology.map(|t| {
+        let (actors, others): (Vec<_>, Vec<_>) = t.workers.iter().partition(|w| w.role == tpsp_proto::v1::Role::Actor);
+        eprintln!(
+            "coordinator: --topology {}: the run starts when {} and {} of its {} actors have joined (waiting up to {:.0} s)",
+            t.path.display(),
+            others.iter().map(|w| w.name.as_str()).collect::<Vec<_>>().join(", "),
+            t.min_actors,
+            actors.len(),
+            t.timeout.as_secs_f64()
+        );
+        svc.core().hold = Some(format!("waiting for the quorum of topology {}", t.name));
+        crate::topology::QuorumWait::new(t, Instant::now(), QUORUM_SAY_EVERY)
+    });
     let mut sup = if serve_only {
         eprintln!("coordinator: --serve-only: waiting for workers started elsewhere");
         None
@@ -284,7 +326,7 @@ pub(crate) async fn up(
         Some(s)
     };
 
-    let started = Instant::now();
+    let mut started = Instant::now();
     let mut last_print = Instant::now() - Duration::from_secs(10);
     let mut interrupted = false;
     let mut failure: Option<anyhow::Error> = None;
@@ -293,7 +335,7 @@ pub(crate) async fn up(
     let plain_every = Duration::from_secs(
         std::env::var("TPSP_PROGRESS_S").ok().and_then(|v| v.parse().ok()).filter(|&s: &u64| s > 0).unwrap_or(30),
     );
-    let run_started = Instant::now();
+    let mut run_started = Instant::now();
     loop {
         tokio::select! {
             _ = &mut ctrl_c => { interrupted = true; eprintln!("\ncoordinator: interrupted; stopping gracefully (final checkpoint)…"); }
@@ -322,6 +364,43 @@ pub(crate) async fn up(
                     failure = Some(e.into());
                     break;
                 }
+            }
+        }
+        if let Some(w) = quorum.as_mut() {
+            let step = {
+                let mut c = svc.core();
+                c.expire();
+                let roll =
+                    w.topology.roll(c.members.values().map(|m| (m.role, m.name.as_str(), m.transport.as_deref())));
+                let step = w.step(&roll, Instant::now());
+                match &step {
+                    crate::topology::Step::Hold { reason, .. } => c.hold = Some(reason.clone()),
+                    crate::topology::Step::Start { .. } => c.release(),
+                }
+                (step, roll)
+            };
+            match step {
+                (crate::topology::Step::Hold { say: Some(line), .. }, _) => eprintln!("coordinator: {line}"),
+                (crate::topology::Step::Hold { say: None, .. }, _) => {}
+                (crate::topology::Step::Start { say }, roll) => {
+                    eprintln!("coordinator: {say}");
+                    if !roll.unexpected.is_empty() {
+                        eprintln!(
+                            "coordinator: joined, not in the topology (admitted): {}",
+                            crate::topology::list(&roll.unexpected, 8)
+                        );
+                    }
+                    for (name, want, said) in &roll.wrong_transport {
+                        eprintln!(
+                            "coordinator: {name} sends over {said}; its node's transport in the topology is {want}"
+                        );
+                    }
+                    (started, run_started) = (Instant::now(), Instant::now());
+                    quorum = None;
+                }
+            }
+            if quorum.is_some() {
+                continue;
             }
         }
         let (st, done) = {

@@ -120,8 +120,28 @@ async fn lying_callers_are_refused_and_the_run_record_is_untouched() {
         join(&mut c, v1::Role::Perturber, "evil", "http://127.0.0.1:1").await,
         Code::AlreadyExists,
     );
-    let hb = c.heartbeat(v1::HeartbeatRequest { worker_id: actor }).await.unwrap().into_inner();
+    let hb = c.heartbeat(v1::HeartbeatRequest { worker_id: actor, ..Default::default() }).await.unwrap().into_inner();
     assert_eq!(hb.perturber_addr, "http://127.0.0.1:50999", "the real perturber's address stands");
+    // A transport or a host that is not one, in a Join or a heartbeat.
+    let lie = |host: &str, transport: &str| v1::JoinRequest {
+        role: v1::Role::Actor as i32,
+        name: "actor-5".into(),
+        host: host.into(),
+        transport: transport.into(),
+        ..Default::default()
+    };
+    let joined = |r: Result<tonic::Response<v1::JoinReply>, tonic::Status>| r.map(|r| r.into_inner().worker_id);
+    expect("Join with transport \"udp\"", joined(c.join(lie("h", "udp")).await), Code::InvalidArgument);
+    expect("Join with a host holding a newline", joined(c.join(lie("h\nx", "shm")).await), Code::InvalidArgument);
+    let beat = v1::HeartbeatRequest { worker_id: actor, transport: "carrier-pigeon".into() };
+    let beaten =
+        |r: Result<tonic::Response<v1::HeartbeatReply>, tonic::Status>| r.map(|r| r.into_inner().lease_ms as u64);
+    expect("Heartbeat with transport \"carrier-pigeon\"", beaten(c.heartbeat(beat).await), Code::InvalidArgument);
+    let said = v1::HeartbeatRequest { worker_id: actor, transport: "grpc".into() };
+    c.heartbeat(said).await.unwrap();
+    let stats = c.get_stats(v1::GetStatsRequest {}).await.unwrap().into_inner();
+    let me = stats.workers.iter().find(|w| w.worker_id == actor).unwrap();
+    assert_eq!((me.transport.as_str(), me.peer.starts_with("127.0.0.1:")), ("grpc", true), "{me:?}");
     expect("Join as a second learner", join(&mut c, v1::Role::Learner, "learner-9", "").await, Code::AlreadyExists);
     // 2. PushBuffer with object index 10⁹, from an unknown worker, an actor, and the perturber.
     let bad = || push(0, vec![candidate(3, &scene3, 1_000_000_000)]);
@@ -207,6 +227,13 @@ async fn lying_callers_are_refused_and_the_run_record_is_untouched() {
     assert_eq!((st.env_steps, st.policy_version), (steps_before, 2));
     assert_eq!(c.sample_scenes(sample(actor)).await.unwrap().into_inner().scenes.len(), 4);
     publish(&mut c, learner, 3, snapshot(&cfg, 3)).await.unwrap();
+    // A run held for its topology's quorum hands out no scene, and says why; released, it does.
+    svc.core().hold = Some("waiting for the quorum of topology t (1 of 2 actors)".into());
+    let held = c.sample_scenes(sample(actor)).await.expect_err("a held run hands out scenes");
+    assert!(tpsp_proto::convert::is_not_started(&held), "{held:?}");
+    assert!(held.message().ends_with("waiting for the quorum of topology t (1 of 2 actors)"), "{}", held.message());
+    svc.core().release();
+    assert_eq!(c.sample_scenes(sample(actor)).await.unwrap().into_inner().scenes.len(), 4);
     println!("{}", table.join("\n"));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -31,7 +31,10 @@ spec:
         - name: coordinator
           image: tpsp:local
           imagePullPolicy: Never
-          command: [coordinator, up, --serve-only, --addr, "0.0.0.0:50061",
+          # --topology: the run starts once the learner, the perturber and the 16 actors of
+          # cluster_16gpu have joined (or after its quorum timeout, starting with whoever has,
+          # and naming who is missing); `coordinator stats` shows each worker's host and transport.
+          command: [coordinator, up, --serve-only, --topology, /configs/topology.toml, --addr, "0.0.0.0:50061",
                  --config, /configs/cluster.toml, --run-dir, /runs/tpsp_cluster]
           env:
             - name: TPSP_TOKEN

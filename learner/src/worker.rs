@@ -123,6 +123,8 @@ pub fn run(args: &WorkerArgs, phases: &telemetry::PhaseTimes) -> Result<()> {
     // The relay: bound now, served once the loop's state exists, and advertised by joining
     // again under the same name (the coordinator replaces the entry).
     let relay = bind_relay(&rt, &cfg, args.relay_advertise.as_deref())?;
+    // It takes chunks over shared memory always, and over the relay when it serves one.
+    session.set_transport(if relay.is_some() { "shm+grpc" } else { "shm" });
     if let Some(r) = &relay {
         rt.block_on(session.advertise(&r.advertise)).context("advertising the trajectory relay")?;
     }

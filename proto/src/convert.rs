@@ -105,6 +105,61 @@ pub struct JoinInfo {
     pub obs_layout_hash: u64,
     /// Where the worker serves gRPC (`http://host:port`), if it does.
     pub advertise_addr: Option<String>,
+    /// The host the worker says it runs on, if it says (see [`check_host`]).
+    pub host: Option<String>,
+    /// How it moves trajectories, if it says (see [`check_transport`]).
+    pub transport: Option<String>,
+}
+
+/// How a coordinator that waits for its topology's quorum begins the UNAVAILABLE status it
+/// answers `SampleScenes` with until the run starts.
+pub const NOT_STARTED: &str = "the run has not started";
+
+/// The status of a run that waits for its quorum (see [`NOT_STARTED`]).
+pub fn not_started(why: &str) -> tonic::Status {
+    tonic::Status::unavailable(format!("{NOT_STARTED}: {why}"))
+}
+
+/// Is `status` a coordinator's "not started yet" (retry later), not a failure?
+pub fn is_not_started(status: &tonic::Status) -> bool {
+    status.code() == tonic::Code::Unavailable && status.message().starts_with(NOT_STARTED)
+}
+
+/// The longest host name a worker may give (a DNS name's limit).
+pub const MAX_HOST_CHARS: usize = 253;
+
+/// The transports a worker may name (`JoinRequest.transport`, `HeartbeatRequest.transport`).
+pub const TRANSPORTS: [&str; 3] = ["shm", "grpc", "shm+grpc"];
+
+/// A worker's host name: empty is "not said"; otherwise 1..=253 characters, no whitespace or
+/// control characters.
+pub fn check_host(host: &str) -> Result<Option<String>, FieldError> {
+    match host {
+        "" => Ok(None),
+        h if h.chars().count() > MAX_HOST_CHARS => {
+            Err(FieldError::new("host", format!("is {} characters, at most {MAX_HOST_CHARS}", h.chars().count())))
+        }
+        h if h.chars().any(|c| c.is_control() || c.is_whitespace()) => {
+            Err(FieldError::new("host", "must not hold whitespace or control characters"))
+        }
+        h => Ok(Some(h.to_string())),
+    }
+}
+
+/// A worker's transport: empty is "not said"; otherwise one of [`TRANSPORTS`].
+pub fn check_transport(transport: &str) -> Result<Option<String>, FieldError> {
+    match transport {
+        "" => Ok(None),
+        t if TRANSPORTS.contains(&t) => Ok(Some(t.to_string())),
+        t => Err(FieldError::new(
+            "transport",
+            format!(
+                "must be one of {} (or empty), got {:?}",
+                TRANSPORTS.join(", "),
+                t.chars().take(40).collect::<String>()
+            ),
+        )),
+    }
 }
 
 impl TryFrom<v1::JoinRequest> for JoinInfo {
@@ -134,7 +189,9 @@ impl TryFrom<v1::JoinRequest> for JoinInfo {
             }
             a => return Err(FieldError::new("advertise_addr", format!("must be http(s)://host:port, got {a:?}"))),
         };
-        Ok(Self { role, name: req.name, obs_layout_hash: req.obs_layout_hash, advertise_addr })
+        let host = check_host(&req.host)?;
+        let transport = check_transport(&req.transport)?;
+        Ok(Self { role, name: req.name, obs_layout_hash: req.obs_layout_hash, advertise_addr, host, transport })
     }
 }
 

@@ -41,6 +41,24 @@ pub struct Session {
     request: v1::JoinRequest,
     reply: v1::JoinReply,
     id: Arc<AtomicU64>,
+    /// The transport this worker says it uses (shared by the clones, so the heartbeat task
+    /// hears [`Session::set_transport`] calls made after it started).
+    transport: Arc<std::sync::Mutex<String>>,
+}
+
+/// This machine's host name as the worker reports it in its Join (`/proc/sys/kernel/hostname`,
+/// else `$HOSTNAME`; empty when neither says). On Kubernetes it is the pod's name, under compose
+/// the container's.
+pub fn this_host() -> String {
+    let raw = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_default();
+    let h = raw.trim();
+    match crate::convert::check_host(h) {
+        Ok(Some(h)) => h,
+        _ => String::new(),
+    }
 }
 
 /// What one heartbeat found.
@@ -62,14 +80,25 @@ impl Session {
     /// Connect to `url` (retrying until `timeout`) and join as `role` under `name`.
     pub async fn join(url: &str, role: v1::Role, name: &str, timeout: Duration) -> Result<Session, SessionError> {
         let client = crate::client::connect(url, timeout).await?;
-        let request = v1::JoinRequest { role: role as i32, name: name.into(), ..Default::default() };
+        let request = v1::JoinRequest { role: role as i32, name: name.into(), host: this_host(), ..Default::default() };
         Session::join_with(client, request).await
     }
 
     /// Join with `client` as `request` says.
     pub async fn join_with(mut client: CoordinatorClient, request: v1::JoinRequest) -> Result<Session, SessionError> {
         let reply = client.join(request.clone()).await.map_err(SessionError::Join)?.into_inner();
-        Ok(Session { client, id: Arc::new(AtomicU64::new(reply.worker_id)), request, reply })
+        let transport = Arc::new(std::sync::Mutex::new(request.transport.clone()));
+        Ok(Session { client, id: Arc::new(AtomicU64::new(reply.worker_id)), request, reply, transport })
+    }
+
+    /// Say how this worker moves trajectories (`shm`, `grpc`, `shm+grpc`): the next heartbeat
+    /// tells the coordinator (`coordinator stats` shows it), and later joins carry it.
+    pub fn set_transport(&self, transport: &str) {
+        *self.transport.lock().unwrap_or_else(|p| p.into_inner()) = transport.to_string();
+    }
+
+    fn transport_now(&self) -> String {
+        self.transport.lock().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
     /// Join again advertising `addr`, where this worker serves gRPC (it binds its port after the
@@ -78,6 +107,7 @@ impl Session {
     pub async fn advertise(&mut self, addr: &str) -> Result<(), SessionError> {
         let mut request = self.request.clone();
         request.advertise_addr = addr.into();
+        request.transport = self.transport_now();
         let reply = self.client.join(request.clone()).await.map_err(SessionError::Join)?.into_inner();
         self.id.store(reply.worker_id, Ordering::SeqCst);
         (self.request, self.reply) = (request, reply);
@@ -123,21 +153,24 @@ impl Session {
     /// One heartbeat, joining again when the coordinator does not know this worker.
     pub async fn beat(&mut self) -> Beat {
         let worker_id = self.worker_id();
-        match self.client.heartbeat(v1::HeartbeatRequest { worker_id }).await {
+        let transport = self.transport_now();
+        match self.client.heartbeat(v1::HeartbeatRequest { worker_id, transport: transport.clone() }).await {
             Ok(r) => Beat::Alive(r.into_inner()),
-            Err(e) if e.code() == tonic::Code::NotFound => match self.client.join(self.request.clone()).await {
-                Ok(j) => {
-                    let j = j.into_inner();
-                    if j.run_id != self.reply.run_id {
-                        return Beat::OtherRun { run_id: j.run_id };
+            Err(e) if e.code() == tonic::Code::NotFound => {
+                match self.client.join(v1::JoinRequest { transport, ..self.request.clone() }).await {
+                    Ok(j) => {
+                        let j = j.into_inner();
+                        if j.run_id != self.reply.run_id {
+                            return Beat::OtherRun { run_id: j.run_id };
+                        }
+                        self.id.store(j.worker_id, Ordering::SeqCst);
+                        let worker_id = j.worker_id;
+                        self.reply = j;
+                        Beat::Rejoined { worker_id }
                     }
-                    self.id.store(j.worker_id, Ordering::SeqCst);
-                    let worker_id = j.worker_id;
-                    self.reply = j;
-                    Beat::Rejoined { worker_id }
+                    Err(e) => Beat::Failed(format!("joining again: {e}")),
                 }
-                Err(e) => Beat::Failed(format!("joining again: {e}")),
-            },
+            }
             Err(e) => Beat::Failed(format!("heartbeat: {e}")),
         }
     }

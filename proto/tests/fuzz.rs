@@ -99,6 +99,8 @@ fn valid_messages() -> Vec<(&'static str, Vec<u8>)> {
                 name: "actor-0".into(),
                 obs_layout_hash: 77,
                 advertise_addr: "http://127.0.0.1:1".into(),
+                host: "node-1".into(),
+                transport: "grpc".into(),
             }
             .encode_to_vec(),
         ),
@@ -268,7 +270,9 @@ proptest! {
         let _ = EpisodeBatch::try_from(v1::ReportEpisodesRequest {
             worker_id: u[3], episodes: vec![ep; n % 8 + usize::from(n > 4096) * 4090], env_steps: u[0],
         });
-        let _ = JoinInfo::try_from(v1::JoinRequest { role, name: name.clone(), obs_layout_hash: u[1], advertise_addr: name });
+        let _ = JoinInfo::try_from(v1::JoinRequest {
+            role, name: name.clone(), obs_layout_hash: u[1], advertise_addr: name.clone(), host: name.clone(), transport: name,
+        });
         let _ = SampleRequest::try_from(v1::SampleScenesRequest { worker_id: u[0], count: u[1] as u32, policy_version: u[2] });
         let z = v1::Perturbation {
             objects: (0..n % 40).map(|i| v1::ObjectPerturbation { obj: u[i % 4] as u32, dv: f[i % 8], dt_s: f[(i + 3) % 8] }).collect(),

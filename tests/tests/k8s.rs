@@ -79,10 +79,11 @@ fn the_manifests_validate_run_our_binaries_and_carry_the_main_jobs_method() {
     // Every container's command parses with its binary (flags known, values where they go).
     let bins = bin_dir();
     let mut commands = 0;
-    let mut cluster_toml = None;
+    let (mut cluster_toml, mut topology_toml) = (None, None);
     for o in &objs {
         if o["kind"] == "ConfigMap" {
             cluster_toml = o["data"]["cluster.toml"].as_str().map(str::to_string);
+            topology_toml = o["data"]["topology.toml"].as_str().map(str::to_string);
         }
         let Some(containers) = o["spec"]["template"]["spec"]["containers"].as_array() else { continue };
         for c in containers {
@@ -125,6 +126,12 @@ fn the_manifests_validate_run_our_binaries_and_carry_the_main_jobs_method() {
     for key in ["scenes", "eval_scenes", "eval_episodes"] {
         assert_eq!(cluster["run"].get(key), main["run"].get(key), "run.{key} differs from configs/tpsp.toml");
     }
+    // The topology the coordinator waits for (`up --serve-only --topology`) is the committed one.
+    let topology: toml::Table =
+        topology_toml.expect("a ConfigMap with topology.toml").parse().expect("topology.toml is TOML");
+    let committed: toml::Table =
+        std::fs::read_to_string(repo().join("deploy/topologies/cluster_16gpu.toml")).unwrap().parse().unwrap();
+    assert_eq!(topology, committed, "the ConfigMap's topology.toml differs from deploy/topologies/cluster_16gpu.toml");
     // And it loads as the coordinator loads it (over the built-in defaults, every key checked).
     let text = toml::to_string(&cluster).unwrap();
     if let Err(e) = tpsp_proto::config::RunConfig::from_layers(&[&text], &[]) {

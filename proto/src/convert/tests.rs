@@ -129,6 +129,30 @@ fn join_checks_role_name_and_hash() {
 }
 
 #[test]
+fn join_host_and_transport_are_checked() {
+    let req = |host: &str, transport: &str| v1::JoinRequest {
+        role: v1::Role::Actor as i32,
+        name: "actor-3".into(),
+        host: host.into(),
+        transport: transport.into(),
+        ..Default::default()
+    };
+    let info = JoinInfo::try_from(req("trainer-node1-7f9c", "grpc")).unwrap();
+    assert_eq!((info.host.as_deref(), info.transport.as_deref()), (Some("trainer-node1-7f9c"), Some("grpc")));
+    let unsaid = JoinInfo::try_from(req("", "")).unwrap();
+    assert_eq!((unsaid.host, unsaid.transport), (None, None), "empty is not said");
+    for t in ["shm", "grpc", "shm+grpc"] {
+        assert!(JoinInfo::try_from(req("h", t)).is_ok(), "{t}");
+    }
+    assert_eq!(field_of(JoinInfo::try_from(req("h", "udp"))), "transport");
+    assert_eq!(field_of(JoinInfo::try_from(req("h", "SHM"))), "transport");
+    assert_eq!(field_of(JoinInfo::try_from(req("my host", "shm"))), "host");
+    assert_eq!(field_of(JoinInfo::try_from(req("h\n", "shm"))), "host");
+    assert!(JoinInfo::try_from(req(&"h".repeat(253), "shm")).is_ok());
+    assert_eq!(field_of(JoinInfo::try_from(req(&"h".repeat(254), "shm"))), "host");
+}
+
+#[test]
 fn field_error_becomes_invalid_argument() {
     let status = tonic::Status::from(FieldError::new("count", "must be in 1..=4096, got 0"));
     assert_eq!(status.code(), tonic::Code::InvalidArgument);
