@@ -336,6 +336,7 @@ pub(crate) async fn up(
         std::env::var("TPSP_PROGRESS_S").ok().and_then(|v| v.parse().ok()).filter(|&s: &u64| s > 0).unwrap_or(30),
     );
     let mut run_started = Instant::now();
+    let mut transports: Option<(crate::topology::Topology, std::collections::BTreeSet<String>)> = None;
     loop {
         tokio::select! {
             _ = &mut ctrl_c => { interrupted = true; eprintln!("\ncoordinator: interrupted; stopping gracefully (final checkpoint)…"); }
@@ -390,17 +391,27 @@ pub(crate) async fn up(
                             crate::topology::list(&roll.unexpected, 8)
                         );
                     }
-                    for (name, want, said) in &roll.wrong_transport {
-                        eprintln!(
-                            "coordinator: {name} sends over {said}; its node's transport in the topology is {want}"
-                        );
-                    }
                     (started, run_started) = (Instant::now(), Instant::now());
-                    quorum = None;
+                    transports = quorum.take().map(|w| (w.topology, std::collections::BTreeSet::new()));
                 }
             }
             if quorum.is_some() {
                 continue;
+            }
+        }
+        // Actors say their transport once they send (after the start): a worker whose transport
+        // is not its node's in the topology is named, once.
+        if let Some((t, named)) = transports.as_mut() {
+            let roll = {
+                let c = svc.core();
+                t.roll(c.members.values().map(|m| (m.role, m.name.as_str(), m.transport.as_deref())))
+            };
+            for (name, want, said) in roll.wrong_transport {
+                if named.insert(name.clone()) {
+                    eprintln!(
+                        "\ncoordinator: {name} sends over {said}; its node's transport in the topology is {want}"
+                    );
+                }
             }
         }
         let (st, done) = {

@@ -81,7 +81,13 @@ pub fn start(cfg: &RunConfig, ckpt_dir: &Path, device: &Device) -> Result<Start>
         });
     }
     let policy = if l.init_policy.is_empty() {
-        let pcfg = PolicyConfig { layout, factored_actions: l.factored_actions, ..PolicyConfig::default() };
+        let pcfg = PolicyConfig {
+            layout,
+            hidden: l.hidden as usize,
+            factored_actions: l.factored_actions,
+            accel_head: l.accel_head.parse().map_err(|e| anyhow::anyhow!("learner.accel_head: {e}"))?,
+            ..PolicyConfig::default()
+        };
         let p = Policy::new(pcfg, cfg.run.seed, device)?;
         if l.steer_prior_rad > 0.0 {
             p.set_steer_prior(l.steer_prior_rad)?;

@@ -213,7 +213,7 @@ mod tests {
         let scene = compile(&straight_road(&cars, 5.5));
         let sim = SimConfig { obs: crate::testutil::LAYOUT, ..Default::default() };
         let f = FeatureExtractor::new(sim).unwrap().extract(&scene).unwrap();
-        let pcfg = tpsp_policy::PolicyConfig { layout: sim.obs, hidden: 8, latent: 6, factored_actions: false };
+        let pcfg = tpsp_policy::PolicyConfig { layout: sim.obs, hidden: 8, latent: 6, ..Default::default() };
         let policy = tpsp_policy::Policy::new(pcfg, 1, &Device::Cpu).unwrap();
         let z_pi = policy.latent(&f.obs, 1).unwrap();
         let zmax = ZMax::default();

@@ -21,11 +21,58 @@ pub struct PolicyConfig {
     /// steering bin holds for every acceleration. The 91-way joint distribution, its sampling,
     /// log-probabilities and entropy are unchanged downstream.
     pub factored_actions: bool,
+    /// How the factored head scores the 7 acceleration bins (default [`AccelHead::Categorical`]).
+    pub accel_head: AccelHead,
+}
+
+/// The acceleration part of the factored actor head.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AccelHead {
+    /// Seven free logits, one per bin.
+    #[default]
+    Categorical,
+    /// A discretised Gaussian over the bin indices (*ours*): two outputs, a centre μ and a width
+    /// σ, give logit_k = −(k − 3 − μ)² / (2σ²), so the distribution over the bins is unimodal and
+    /// its most likely bin is the one nearest μ. A categorical head can put its mass on two
+    /// distant bins (hard braking and holding speed): sampled, the mixture keeps a mean
+    /// deceleration, while greedy decoding takes one mode and drops the other. The
+    /// ordinal/Gaussian parameterisations of Tang & Agrawal 2020 ("Discretizing continuous
+    /// action space for on-policy optimization") share this structure.
+    Gaussian,
+}
+
+impl AccelHead {
+    /// The config name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AccelHead::Categorical => "categorical",
+            AccelHead::Gaussian => "gaussian",
+        }
+    }
+}
+
+impl std::str::FromStr for AccelHead {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<AccelHead, String> {
+        match s {
+            "categorical" => Ok(AccelHead::Categorical),
+            "gaussian" => Ok(AccelHead::Gaussian),
+            o => Err(format!("must be categorical | gaussian, got {o:?}")),
+        }
+    }
 }
 
 impl Default for PolicyConfig {
     fn default() -> Self {
-        PolicyConfig { layout: ObsLayout::DEFAULT, hidden: 64, latent: 64, factored_actions: false }
+        PolicyConfig {
+            layout: ObsLayout::DEFAULT,
+            hidden: 64,
+            latent: 64,
+            factored_actions: false,
+            accel_head: AccelHead::Categorical,
+        }
     }
 }
 
@@ -47,6 +94,11 @@ impl PolicyConfig {
             if v == 0 || v > Self::MAX_WIDTH {
                 errs.push(format!("{k} must be in 1..={}, got {v}", Self::MAX_WIDTH));
             }
+        }
+        if self.accel_head == AccelHead::Gaussian && !self.factored_actions {
+            errs.push(
+                "accel_head = gaussian needs factored_actions (the head scores the acceleration bins apart)".into(),
+            );
         }
         if errs.is_empty() { Ok(()) } else { Err(PolicyError::Config(errs)) }
     }
@@ -77,9 +129,10 @@ mod tests {
             hidden: 0,
             latent: 64,
             factored_actions: false,
+            accel_head: AccelHead::Gaussian,
         };
         match c.validate() {
-            Err(PolicyError::Config(errs)) => assert_eq!(errs.len(), 3, "{errs:?}"),
+            Err(PolicyError::Config(errs)) => assert_eq!(errs.len(), 4, "{errs:?}"),
             other => panic!("expected config error, got {other:?}"),
         }
         assert!(serde_json::from_str::<PolicyConfig>(r#"{"hiden": 3}"#).is_err());

@@ -46,7 +46,7 @@ mod net;
 pub mod optim;
 mod snapshot;
 
-pub use config::PolicyConfig;
+pub use config::{AccelHead, PolicyConfig};
 pub use dist::log_prob_entropy;
 pub use error::{PolicyError, Result};
 pub use grad::clip_grad_norm;

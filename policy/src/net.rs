@@ -23,6 +23,7 @@ use candle_nn::{Linear, VarBuilder, VarMap};
 use tpsp_sim::config::ObsLayout;
 use tpsp_sim::rng::Rng;
 
+use crate::config::AccelHead;
 use crate::kernels::{SlotSpec, bias_tanh, slot_encode_groups};
 use crate::{NUM_ACTIONS, PolicyConfig, PolicyError, Result, init};
 use tpsp_sim::world::dynamics::{NUM_ACCEL, NUM_STEER, steer_of};
@@ -48,7 +49,11 @@ pub(crate) struct ParamSpec {
 
 /// Outputs of the actor head: 91 joint logits, or 13 + 7 factored ones.
 pub(crate) fn actor_outputs(cfg: &PolicyConfig) -> usize {
-    if cfg.factored_actions { NUM_STEER + NUM_ACCEL } else { NUM_ACTIONS }
+    match (cfg.factored_actions, cfg.accel_head) {
+        (true, AccelHead::Gaussian) => NUM_STEER + 2,
+        (true, AccelHead::Categorical) => NUM_STEER + NUM_ACCEL,
+        (false, _) => NUM_ACTIONS,
+    }
 }
 
 /// The fixed `[13 + 7, 91]` 0/1 matrix that turns factored logits (steer 0..13, then accel
@@ -61,6 +66,32 @@ fn expansion(device: &Device) -> Result<Tensor> {
     }
     Ok(Tensor::from_vec(m, (NUM_STEER + NUM_ACCEL, NUM_ACTIONS), device)?)
 }
+
+/// The discretised-Gaussian acceleration head ([`AccelHead::Gaussian`]): `head [B, 13 + 2]`
+/// (steering logits, then the raw centre and width) → `[B, 13 + 7]` factored logits. In bin
+/// units around the middle bin: μ = 3.5·tanh(x₀) ∈ (−3.5, 3.5), σ = 0.3 + 1.7·e^{clamp(x₁, −6, 1.5)}
+/// (2 bins at x₁ = 0, a near-uniform start; at least 0.3, where the next bin has ~0.4% of the
+/// mass), and logit_k = −(k − 3 − μ)² / (2σ²).
+pub(crate) fn gaussian_accel_logits(head: &Tensor) -> Result<Tensor> {
+    let b = head.dim(0)?;
+    let steer = head.narrow(1, 0, NUM_STEER)?;
+    let mu = (head.narrow(1, NUM_STEER, 1)?.tanh()? * GAUSS_MU_MAX)?;
+    let sigma =
+        ((head.narrow(1, NUM_STEER + 1, 1)?.clamp(-6.0f32, 1.5f32)?.exp()? * GAUSS_SIGMA_SCALE)? + GAUSS_SIGMA_MIN)?;
+    let mid = (NUM_ACCEL / 2) as f32;
+    let bins: Vec<f32> = (0..NUM_ACCEL).map(|k| k as f32 - mid).collect();
+    let bins = Tensor::from_vec(bins, (1, NUM_ACCEL), head.device())?.broadcast_as((b, NUM_ACCEL))?;
+    let d = bins.broadcast_sub(&mu)?;
+    let two_var = (sigma.sqr()? * 2.0)?;
+    let accel = d.sqr()?.broadcast_div(&two_var)?.neg()?;
+    Ok(Tensor::cat(&[&steer, &accel], 1)?)
+}
+
+/// μ's range of the Gaussian head, in bins from the middle one.
+const GAUSS_MU_MAX: f64 = 3.5;
+/// σ's floor and scale of the Gaussian head, in bins.
+const GAUSS_SIGMA_MIN: f64 = 0.3;
+const GAUSS_SIGMA_SCALE: f64 = 1.7;
 
 /// Every parameter of π_θ for `cfg`, in a fixed order (also the order of seeded init streams).
 pub(crate) fn param_specs(cfg: &PolicyConfig) -> Vec<ParamSpec> {
@@ -163,8 +194,10 @@ impl Policy {
         }
         let prior = |steer: f32| -0.5 * (steer / steer_std_rad) * (steer / steer_std_rad);
         let bias: Vec<f32> = if self.cfg.factored_actions {
-            // Steering logits carry the prior; acceleration logits stay 0.
-            (0..NUM_STEER).map(|i| prior(steer_of(i))).chain(std::iter::repeat_n(0.0, NUM_ACCEL)).collect()
+            // Steering logits carry the prior; the acceleration outputs stay 0 (uniform logits,
+            // or a Gaussian head's centre 0 and its starting width).
+            let accel_outputs = actor_outputs(&self.cfg) - NUM_STEER;
+            (0..NUM_STEER).map(|i| prior(steer_of(i))).chain(std::iter::repeat_n(0.0, accel_outputs)).collect()
         } else {
             (0..NUM_ACTIONS as u16).map(|a| prior(tpsp_sim::world::dynamics::decode_action(a).1)).collect()
         };
@@ -237,6 +270,10 @@ impl Policy {
         let fused = slot_encode_groups(obs, &w_enc, &b_enc, &[ego_spec, partner_spec, road_spec])?;
         let latent = bias_tanh(&fused.matmul(&t(&self.fuse.0).t()?)?, &t(&self.fuse.1))?;
         let head = l(&self.actor).forward(&latent)?;
+        let head = match self.cfg.accel_head {
+            AccelHead::Gaussian => gaussian_accel_logits(&head)?,
+            AccelHead::Categorical => head,
+        };
         let logits = match &self.expand {
             Some(m) => head.matmul(m)?,
             None => head,
@@ -256,6 +293,7 @@ pub(crate) mod tests {
             hidden: 8,
             latent: 5,
             factored_actions: false,
+            accel_head: AccelHead::Categorical,
         }
     }
 
@@ -423,5 +461,58 @@ pub(crate) mod tests {
                 assert!((joint[a] - want).abs() < 1e-5, "action {a}: {} vs {want}", joint[a]);
             }
         }
+    }
+
+    #[test]
+    fn the_gaussian_accel_head_scores_bins_by_their_distance_from_mu() {
+        // By hand: μ = −1 bin (x₀ = atanh(−1/3.5)), σ = 1 bin (x₁ = ln(0.7/1.7)), so
+        // logit_k = −(k − 3 + 1)²/2 = [−2, −0.5, 0, −0.5, −2, −4.5, −8]: the −4/3 m/s² bin leads.
+        let mut row = vec![0.5f32; NUM_STEER];
+        row.extend([(-1.0f64 / 3.5).atanh() as f32, (0.7f64 / 1.7).ln() as f32]);
+        let head = Tensor::from_vec(row, (1, NUM_STEER + 2), &Device::Cpu).unwrap();
+        let out: Vec<f32> = gaussian_accel_logits(&head).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(out.len(), NUM_STEER + NUM_ACCEL);
+        assert!(out[..NUM_STEER].iter().all(|&v| v == 0.5), "the steering logits pass through");
+        let want = [-2.0f32, -0.5, 0.0, -0.5, -2.0, -4.5, -8.0];
+        for (k, (&got, want)) in out[NUM_STEER..].iter().zip(want).enumerate() {
+            assert!((got - want).abs() < 1e-4, "bin {k}: {got} vs {want}");
+        }
+        // At x = 0 (a fresh policy): μ = 0, σ = 2, a broad start centred on holding speed.
+        let zero = Tensor::zeros((1, NUM_STEER + 2), DType::F32, &Device::Cpu).unwrap();
+        let z: Vec<f32> = gaussian_accel_logits(&zero).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert!((z[NUM_STEER] - (-9.0 / 8.0)).abs() < 1e-5, "−3²/(2·2²): {}", z[NUM_STEER]);
+    }
+
+    #[test]
+    fn a_gaussian_head_policy_is_unimodal_in_acceleration_and_trains() {
+        let cfg = PolicyConfig { factored_actions: true, accel_head: AccelHead::Gaussian, ..tiny_cfg() };
+        let p = Policy::new(cfg, 11, &Device::Cpu).unwrap();
+        let categorical = Policy::new(PolicyConfig { factored_actions: true, ..tiny_cfg() }, 11, &Device::Cpu).unwrap();
+        assert_eq!(p.num_params(), categorical.num_params() - 5 * (5 + 1), "2 acceleration outputs, not 7");
+        p.set_steer_prior(0.15).unwrap();
+        // Push the head's weights far from init so the distributions are sharp and varied.
+        {
+            let vars = p.varmap().data().lock().unwrap();
+            let w = vars.get("actor.weight").unwrap();
+            let big = (w.as_tensor() * 300.0).unwrap();
+            w.set(&big).unwrap();
+        }
+        let obs = random_obs(&cfg.layout, 16, 4);
+        let (logits, _, _) = out_vec(&p, &obs, 16);
+        for row in logits.chunks(NUM_ACTIONS) {
+            let accel: Vec<f32> = (0..NUM_ACCEL).map(|k| row[k * NUM_STEER]).collect();
+            let top = (0..NUM_ACCEL).max_by(|&a, &b| accel[a].total_cmp(&accel[b])).unwrap();
+            assert!(accel[..=top].windows(2).all(|w| w[0] <= w[1]), "rising to the mode: {accel:?}");
+            assert!(accel[top..].windows(2).all(|w| w[0] >= w[1]), "falling after it: {accel:?}");
+        }
+        // Gradients reach the head's two acceleration outputs.
+        let t = Tensor::from_vec(obs, (16, cfg.layout.dim()), &Device::Cpu).unwrap();
+        let out = p.forward(&t).unwrap();
+        let loss = out.logits.sqr().unwrap().mean_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let vars = p.varmap().data().lock().unwrap();
+        let g = grads.get(vars.get("actor.weight").unwrap().as_tensor()).expect("actor.weight has a gradient");
+        let g: Vec<Vec<f32>> = g.to_vec2().unwrap();
+        assert!(g[NUM_STEER..].iter().flatten().any(|&v| v != 0.0), "μ and σ get gradients");
     }
 }

@@ -181,6 +181,15 @@ pub struct LearnerSection {
     /// π_θ's actor head is factored into 13 steering and 7 acceleration logits (default false:
     /// one logit per each of the 91 joint actions; see `PolicyConfig::factored_actions`).
     pub factored_actions: bool,
+    /// The factored head's acceleration part: `categorical` (7 free logits) or `gaussian` (a
+    /// discretised Gaussian over the bins: unimodal, so greedy decoding takes the bin nearest
+    /// its centre; see `tpsp_policy::AccelHead`) (default categorical; gaussian needs
+    /// `factored_actions`).
+    pub accel_head: String,
+    /// Width H of π_θ's three slot encoders (ego, partners, roads; each Linear + tanh, then
+    /// max-pooled), the fused layer taking 3H (default 64, the paper's "hidden 64"; 8..=512).
+    /// A snapshot carries its own width: `init_policy` and a resumed run keep theirs.
+    pub hidden: u32,
     /// A fresh policy starts from a steering prior: actor bias −½(steer/σ)² with this σ in rad
     /// (default 0: the uniform start of an orthogonal init; see `Policy::set_steer_prior`).
     pub steer_prior_rad: f32,
@@ -211,6 +220,8 @@ impl Default for LearnerSection {
             frozen: false,
             init_policy: String::new(),
             steer_prior_rad: 0.0,
+            hidden: 64,
+            accel_head: "categorical".into(),
             factored_actions: false,
             relay_addr: String::new(),
         }
@@ -701,6 +712,15 @@ impl RunConfig {
                 e.push(format!("{k} must be ≥ 0, got {v}"));
             }
         }
+        match l.accel_head.as_str() {
+            "categorical" => {}
+            "gaussian" if l.factored_actions => {}
+            "gaussian" => e.push("learner.accel_head = \"gaussian\" needs learner.factored_actions = true".into()),
+            o => e.push(format!("learner.accel_head must be categorical | gaussian, got {o:?}")),
+        }
+        if !(8..=512).contains(&l.hidden) {
+            e.push(format!("learner.hidden must be in 8..=512, got {}", l.hidden));
+        }
         if !(l.steer_prior_rad >= 0.0 && l.steer_prior_rad.is_finite()) {
             e.push(format!("learner.steer_prior_rad must be ≥ 0 (0 = off), got {}", l.steer_prior_rad));
         }
@@ -958,5 +978,17 @@ mod tests {
         assert_eq!(e(&["actor.transport=grpc", "learner.relay_addr=0.0.0.0:50063"]), None);
         assert!(e(&["actor.transport=udp"]).unwrap().contains("actor.transport"));
         assert!(e(&["learner.relay_addr=localhost"]).unwrap().contains("learner.relay_addr"));
+    }
+
+    #[test]
+    fn the_policy_shape_options_are_checked() {
+        let e = |kv: &[&str]| {
+            let kv: Vec<String> = kv.iter().map(|s| s.to_string()).collect();
+            RunConfig::from_layers(&[""], &kv).err().map(|e| e.to_string())
+        };
+        assert_eq!(e(&["learner.accel_head=gaussian", "learner.factored_actions=true", "learner.hidden=128"]), None);
+        assert!(e(&["learner.accel_head=gaussian"]).unwrap().contains("needs learner.factored_actions = true"));
+        assert!(e(&["learner.accel_head=beta"]).unwrap().contains("learner.accel_head must be categorical | gaussian"));
+        assert!(e(&["learner.hidden=4"]).unwrap().contains("learner.hidden must be in 8..=512, got 4"));
     }
 }
