@@ -31,6 +31,8 @@ data:
     relay_addr = "0.0.0.0:50063"
     # configs/tpsp.toml's [learner] (checked as the sections below are).
     bootstrap_time_limit = false
+    factored_actions = true
+    accel_head = "gaussian"
 
     [perturber]
     enabled = true
