@@ -1,7 +1,9 @@
 //! The trajectory relay on loopback: good chunks arrive in order and whole, a bad one ends its
 //! stream with INVALID_ARGUMENT naming what is wrong (and is counted), a caller without the
 //! run's token is refused, and a learner that stops reading stops its actor within a few chunks
-//! (the stream is bounded), which then goes on when the learner does.
+//! (the stream is bounded), which then goes on when the learner does. The same chunk sent over
+//! iceoryx2 and over the relay arrives bit-identical, and the same corruption is refused on both
+//! paths with the same reason.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -152,4 +154,84 @@ fn a_learner_that_stops_reading_holds_its_actor_back() {
         std::thread::sleep(Duration::from_millis(50));
     }
     assert_eq!(stats.streams.load(Ordering::Relaxed), 1);
+}
+
+/// A chunk whose every field holds a value of its own (not zeros), so a byte moved or lost shows.
+fn varied_chunk(layout: ChunkLayout, seq_no: u64, nan: bool) -> AlignedBuf {
+    let mut buf = AlignedBuf::zeroed(layout.total_bytes());
+    let meta = ChunkMeta { run_id_hash: RUN, actor_id: 2, policy_version: 1, seq_no };
+    let mut w = ChunkWriter::new(buf.as_bytes_mut(), layout, &meta).unwrap();
+    for t in 0..=layout.num_steps() {
+        for (i, x) in w.obs_row_mut(t).iter_mut().enumerate() {
+            *x = (t * 31 + i) as f32 * 0.25 - 3.0;
+        }
+        w.value_row_mut(t).fill(t as f32 * 0.5);
+    }
+    for t in 0..layout.num_steps() {
+        w.actions_row_mut(t).fill((t * 7 % 91) as u16);
+        w.reward_row_mut(t).fill(-(t as f32) * 0.125);
+    }
+    if nan {
+        w.reward_row_mut(1)[0] = f32::NAN;
+    }
+    w.finish();
+    buf
+}
+
+#[test]
+fn a_chunk_arrives_bit_identical_over_shm_and_the_relay_and_a_corrupt_one_is_refused_on_both() {
+    use tpsp_proto::shm::{ChunkPublisher, ChunkSubscriber};
+    let layout = ChunkLayout::new(4, 8, 6).unwrap();
+    let expect = Expectation { run_id_hash: RUN, obs_dim: 6 };
+    let (good, bad) = (varied_chunk(layout, 5, false), varied_chunk(layout, 6, true));
+    let sent: Vec<Vec<u8>> = [&good, &bad].iter().map(|b| b.as_bytes().to_vec()).collect();
+
+    // Over iceoryx2: what the learner's intake reads, checked as it checks it.
+    let run_id = format!("xport-{}", std::process::id());
+    let mut sub = ChunkSubscriber::open(&run_id).unwrap();
+    let publisher = {
+        let (run_id, sent) = (run_id.clone(), sent.clone());
+        std::thread::spawn(move || {
+            let mut p = ChunkPublisher::open(&run_id, 2, layout.total_bytes()).unwrap();
+            for bytes in &sent {
+                p.publish_copy(bytes).unwrap();
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        })
+    };
+    let shm_good = sub.recv_chunk_timeout(Duration::from_secs(20)).unwrap().expect("a chunk within 20 s");
+    let shm_good_bytes = shm_good.bytes()[..layout.total_bytes()].to_vec();
+    assert!(ChunkView::parse(&shm_good_bytes, &expect).is_ok());
+    let shm_bad = sub.recv_chunk_timeout(Duration::from_secs(20)).unwrap().expect("a chunk within 20 s");
+    let shm_refusal = ChunkView::parse(&shm_bad.bytes()[..layout.total_bytes()], &expect).unwrap_err().to_string();
+    publisher.join().unwrap();
+
+    // Over the relay: what its handler queues for the learner, and what it refuses.
+    let rt = runtime();
+    let (url, stats, mut rx) = serve(&rt, layout, None);
+    let msg = |b: &AlignedBuf| tpsp_proto::relay::message(9, AlignedBuf::from_bytes(b.as_bytes()).into());
+    rt.block_on(async {
+        let mut c = connect_relay(&url, None, max_message(&layout)).await.unwrap();
+        c.push_chunks(tokio_stream::iter(vec![msg(&good)])).await
+    })
+    .unwrap();
+    let relay_good = rx.try_recv().expect("the good chunk is queued");
+    let status = rt
+        .block_on(async {
+            let mut c = connect_relay(&url, None, max_message(&layout)).await.unwrap();
+            c.push_chunks(tokio_stream::iter(vec![msg(&bad)])).await
+        })
+        .unwrap_err();
+
+    assert_eq!(shm_good_bytes, sent[0], "shared memory delivers the bytes sent");
+    assert_eq!(relay_good.bytes(), &sent[0][..], "the relay delivers the bytes sent");
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+    assert!(shm_refusal.contains("non-finite reward") && shm_refusal.contains("step 1, env 0"), "{shm_refusal}");
+    assert!(
+        status.message().contains(&shm_refusal),
+        "the same reason on both paths: {:?} / {shm_refusal:?}",
+        status.message()
+    );
+    assert_eq!((stats.chunks.load(Ordering::Relaxed), stats.refused.load(Ordering::Relaxed)), (1, 1));
+    assert!(rx.try_recv().is_err(), "the corrupt chunk was not queued");
 }
