@@ -333,6 +333,11 @@ impl Topology {
         roll
     }
 
+    /// Who of the expected workers is among the live members of `core`.
+    pub fn roll_of(&self, core: &crate::state::Core) -> Roll {
+        self.roll(core.members.values().map(|m| (m.role, m.name.as_str(), m.transport.as_deref())))
+    }
+
     /// Has the quorum joined: the learner, the perturber (where expected), `min_actors` actors?
     pub fn quorum_met(&self, roll: &Roll) -> bool {
         roll.essentials_joined && roll.actors_joined >= self.min_actors

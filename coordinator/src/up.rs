@@ -371,8 +371,7 @@ pub(crate) async fn up(
             let step = {
                 let mut c = svc.core();
                 c.expire();
-                let roll =
-                    w.topology.roll(c.members.values().map(|m| (m.role, m.name.as_str(), m.transport.as_deref())));
+                let roll = w.topology.roll_of(&c);
                 let step = w.step(&roll, Instant::now());
                 match &step {
                     crate::topology::Step::Hold { reason, .. } => c.hold = Some(reason.clone()),
@@ -404,7 +403,7 @@ pub(crate) async fn up(
         if let Some((t, named)) = transports.as_mut() {
             let roll = {
                 let c = svc.core();
-                t.roll(c.members.values().map(|m| (m.role, m.name.as_str(), m.transport.as_deref())))
+                t.roll_of(&c)
             };
             for (name, want, said) in roll.wrong_transport {
                 if named.insert(name.clone()) {

@@ -114,3 +114,23 @@ pub fn chromium() -> Option<PathBuf> {
     eprintln!("SKIP: no Chromium (install Debian's `chromium` package, or set TPSP_CHROMIUM)");
     None
 }
+
+/// Read `child`'s stderr (piped) on a thread: each line goes to the returned channel as it
+/// comes, and the thread returns them all, joined, when the stream ends.
+pub fn stderr_lines(
+    child: &mut std::process::Child,
+) -> (std::sync::mpsc::Receiver<String>, std::thread::JoinHandle<String>) {
+    use std::io::BufRead;
+    let stderr = child.stderr.take().expect("the child's stderr is piped");
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    let reader = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line.clone());
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    (rx, reader)
+}

@@ -3,10 +3,9 @@
 //! `--transport grpc`, as a remote one would be. The learner takes chunks from both sources at
 //! once, and the run completes with both actors stopping by themselves.
 
-use std::io::BufRead;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-use tpsp_tests::{bin_dir, temp_dir};
+use tpsp_tests::{bin_dir, stderr_lines, temp_dir};
 
 /// The value of `key=N` in the learner's last `stopping` line.
 fn field(log: &str, key: &str) -> Option<u64> {
@@ -35,17 +34,7 @@ fn the_learner_takes_chunks_from_shared_memory_and_the_relay_at_once() {
         .spawn()
         .expect("coordinator up starts");
     // The coordinator's address, from its first line; the rest of stderr is kept.
-    let (tx, rx) = std::sync::mpsc::channel::<String>();
-    let stderr = up.stderr.take().unwrap();
-    let reader = std::thread::spawn(move || {
-        let mut all = String::new();
-        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
-            let _ = tx.send(line.clone());
-            all.push_str(&line);
-            all.push('\n');
-        }
-        all
-    });
+    let (rx, reader) = stderr_lines(&mut up);
     let deadline = Instant::now() + Duration::from_secs(60);
     let url = loop {
         let line = rx.recv_timeout(deadline.saturating_duration_since(Instant::now())).expect("up names its address");

@@ -3,12 +3,11 @@
 //! here; workers started by hand, as an orchestrator would), or starts short after the quorum
 //! timeout naming who is missing; `coordinator stats` shows each worker's host and transport.
 
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
-use tpsp_tests::{bin_dir, temp_dir};
+use tpsp_tests::{bin_dir, stderr_lines, temp_dir};
 
 fn root() -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
@@ -46,17 +45,7 @@ fn serve(topology: &Path, run_dir: &Path) -> (Child, Receiver<String>, std::thre
         .stderr(Stdio::piped())
         .spawn()
         .expect("coordinator up starts");
-    let (tx, rx) = std::sync::mpsc::channel::<String>();
-    let stderr = up.stderr.take().unwrap();
-    let reader = std::thread::spawn(move || {
-        let mut all = String::new();
-        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
-            let _ = tx.send(line.clone());
-            all.push_str(&line);
-            all.push('\n');
-        }
-        all
-    });
+    let (rx, reader) = stderr_lines(&mut up);
     let url = wait_for(&rx, "serving on ", Duration::from_secs(60));
     let url =
         url[url.find("serving on ").unwrap() + "serving on ".len()..].split(';').next().unwrap().trim().to_string();
