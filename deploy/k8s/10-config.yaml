@@ -72,7 +72,7 @@ data:
     goal_progress = 4.0
     per_step = -0.02
     ttc_violation = 0.1
-    ttc_first = 1.0
+    ttc_first = 2.0
     timeout = -1.0
     accel = 0.02
     offroad_pays_rest = true
