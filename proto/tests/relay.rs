@@ -14,10 +14,21 @@ use tpsp_proto::v1;
 
 const RUN: u64 = 0xfeed_beef;
 
+/// A chunk whose every field holds a value of its own (not zeros), so a byte moved or lost shows.
 fn chunk(layout: ChunkLayout, seq_no: u64, nan: bool) -> AlignedBuf {
     let mut buf = AlignedBuf::zeroed(layout.total_bytes());
     let meta = ChunkMeta { run_id_hash: RUN, actor_id: 2, policy_version: 1, seq_no };
     let mut w = ChunkWriter::new(buf.as_bytes_mut(), layout, &meta).unwrap();
+    for t in 0..=layout.num_steps() {
+        for (i, x) in w.obs_row_mut(t).iter_mut().enumerate() {
+            *x = (t * 31 + i) as f32 * 0.25 - 3.0;
+        }
+        w.value_row_mut(t).fill(t as f32 * 0.5);
+    }
+    for t in 0..layout.num_steps() {
+        w.actions_row_mut(t).fill((t * 7 % 91) as u16);
+        w.reward_row_mut(t).fill(-(t as f32) * 0.125);
+    }
     if nan {
         w.reward_row_mut(1)[0] = f32::NAN;
     }
@@ -156,34 +167,12 @@ fn a_learner_that_stops_reading_holds_its_actor_back() {
     assert_eq!(stats.streams.load(Ordering::Relaxed), 1);
 }
 
-/// A chunk whose every field holds a value of its own (not zeros), so a byte moved or lost shows.
-fn varied_chunk(layout: ChunkLayout, seq_no: u64, nan: bool) -> AlignedBuf {
-    let mut buf = AlignedBuf::zeroed(layout.total_bytes());
-    let meta = ChunkMeta { run_id_hash: RUN, actor_id: 2, policy_version: 1, seq_no };
-    let mut w = ChunkWriter::new(buf.as_bytes_mut(), layout, &meta).unwrap();
-    for t in 0..=layout.num_steps() {
-        for (i, x) in w.obs_row_mut(t).iter_mut().enumerate() {
-            *x = (t * 31 + i) as f32 * 0.25 - 3.0;
-        }
-        w.value_row_mut(t).fill(t as f32 * 0.5);
-    }
-    for t in 0..layout.num_steps() {
-        w.actions_row_mut(t).fill((t * 7 % 91) as u16);
-        w.reward_row_mut(t).fill(-(t as f32) * 0.125);
-    }
-    if nan {
-        w.reward_row_mut(1)[0] = f32::NAN;
-    }
-    w.finish();
-    buf
-}
-
 #[test]
 fn a_chunk_arrives_bit_identical_over_shm_and_the_relay_and_a_corrupt_one_is_refused_on_both() {
     use tpsp_proto::shm::{ChunkPublisher, ChunkSubscriber};
     let layout = ChunkLayout::new(4, 8, 6).unwrap();
     let expect = Expectation { run_id_hash: RUN, obs_dim: 6 };
-    let (good, bad) = (varied_chunk(layout, 5, false), varied_chunk(layout, 6, true));
+    let (good, bad) = (chunk(layout, 5, false), chunk(layout, 6, true));
     let sent: Vec<Vec<u8>> = [&good, &bad].iter().map(|b| b.as_bytes().to_vec()).collect();
 
     // Over iceoryx2: what the learner's intake reads, checked as it checks it.
