@@ -11,6 +11,13 @@
 //! Each stage reports NC, DAC, TTC, EP, goal, collision (total and at fault) and off-road as
 //! means with 95% bootstrap intervals over scenes (one greedy episode per scene), and the same
 //! per family.
+//!
+//! Stage 2 is also run in its two parts ([`parts`]): each z's object part alone (the objects'
+//! δv, δt; the ego as logged) and its ego part alone (δs, δd, δψ, δv; no object perturbed).
+//! They answer where a policy's stage-2 failures come from, which the full z cannot: a stage-2
+//! episode ends when the ego leaves the road, so an ego that the ego part sends off the road
+//! early is never met by the objects the object part moved, and the full z's NC can rise as
+//! the policy leaves the road more (grid 6 of `results/issue16/README.md`).
 
 use crate::eval::{EvalEpisode, EvalIntervals, EvalReport, rollouts};
 use serde::{Deserialize, Serialize};
@@ -158,6 +165,19 @@ impl StageReport {
     }
 }
 
+/// The stages of one benchmark run.
+#[derive(Clone, Debug, Serialize)]
+pub struct Stages {
+    pub stage1: StageReport,
+    /// The real scenes (every controllable vehicle as the ego once), when present.
+    pub stage1_real: Option<StageReport>,
+    pub stage2: StageReport,
+    /// Stage 2 with each z's object part only ([`parts`]).
+    pub stage2_objects: StageReport,
+    /// Stage 2 with each z's ego part only.
+    pub stage2_ego: StageReport,
+}
+
 /// `bench.json`.
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchReport {
@@ -165,10 +185,18 @@ pub struct BenchReport {
     pub policy_version: u64,
     pub stage2_file: String,
     pub stage2_hash: String,
-    pub stage1: StageReport,
-    /// The real scenes (every controllable vehicle as the ego once), when present.
-    pub stage1_real: Option<StageReport>,
-    pub stage2: StageReport,
+    #[serde(flatten)]
+    pub stages: Stages,
+}
+
+/// The two parts of a z: its objects' (δv, δt) with the ego unperturbed, and the ego's
+/// (δs, δd, δψ, δv) with no object perturbed.
+pub fn parts(z: &Perturbation) -> (Perturbation, Perturbation) {
+    let mut objects = *z;
+    objects.ego = EgoPerturbation::default();
+    let mut ego = Perturbation::ZERO;
+    ego.ego = z.ego;
+    (objects, ego)
 }
 
 fn cell(i: &Interval) -> String {
@@ -181,12 +209,18 @@ impl BenchReport {
         let mut s = format!(
             "# Two-stage benchmark: policy v{} ({})\n\nStage-2 set: `{}` ({}, {} scenes). Greedy, one episode per scene; \
              95% bootstrap intervals over scenes.\n\n",
-            self.policy_version, self.policy, self.stage2_file, self.stage2_hash, self.stage2.report.episodes
+            self.policy_version, self.policy, self.stage2_file, self.stage2_hash, self.stages.stage2.report.episodes
         );
         s.push_str("| stage | scenes | NC | DAC | TTC | EP | goal | collision | at fault | off-road |\n");
         s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
-        let mut rows = vec![("S1", &self.stage1), ("S2", &self.stage2)];
-        if let Some(r) = &self.stage1_real {
+        let st = &self.stages;
+        let mut rows = vec![
+            ("S1", &st.stage1),
+            ("S2", &st.stage2),
+            ("S2 objects only", &st.stage2_objects),
+            ("S2 ego only", &st.stage2_ego),
+        ];
+        if let Some(r) = &st.stage1_real {
             rows.insert(1, ("S1 real", r));
         }
         for (name, st) in &rows {
@@ -204,7 +238,16 @@ impl BenchReport {
                 cell(&i.off_road)
             ));
         }
-        for (name, st) in [("Stage 1", &self.stage1), ("Stage 2", &self.stage2)] {
+        s.push_str(
+            "\nS2 objects only: each stage-2 z's object part (δv, δt), the ego as logged; S2 ego only: its ego part \
+             (δs, δd, δψ, δv), no object perturbed.\n",
+        );
+        for (name, st) in [
+            ("Stage 1", &st.stage1),
+            ("Stage 2", &st.stage2),
+            ("Stage 2, objects only,", &st.stage2_objects),
+            ("Stage 2, ego only,", &st.stage2_ego),
+        ] {
             s.push_str(&format!(
                 "\n{name} per family (mean %):\n\n| family | scenes | NC | DAC | TTC | EP | goal | collision | at fault | off-road |\n|---|---|---|---|---|---|---|---|---|---|\n"
             ));
@@ -228,7 +271,8 @@ impl BenchReport {
     }
 }
 
-/// Build the stage reports: stage 1 on `stage1` (scene id, start) pairs, stage 2 on the file's.
+/// Build the stage reports: stage 1 on `stage1` (scene id, start) pairs, stage 2 on the file's,
+/// whole and in its two [`parts`].
 pub fn bench(
     policy: &Policy,
     policy_version: u64,
@@ -237,7 +281,7 @@ pub fn bench(
     stage2: (&str, &str, Vec<(Stage2Entry, EpisodeInit)>),
     sim: SimConfig,
     threads: usize,
-) -> anyhow::Result<(StageReport, Option<StageReport>, StageReport)> {
+) -> anyhow::Result<Stages> {
     let run = |label: &str, starts: Vec<(String, EpisodeInit)>| -> anyhow::Result<StageReport> {
         Ok(StageReport::new(crate::eval::evaluate_starts(policy, policy_version, label, starts, sim, threads, None)?))
     };
@@ -247,9 +291,22 @@ pub fn bench(
         None => None,
     };
     let (file, hash, entries) = stage2;
+    let (mut objects, mut ego) = (Vec::with_capacity(entries.len()), Vec::with_capacity(entries.len()));
+    for (e, _) in &entries {
+        let scene = generated_scene(&e.scene).map_err(anyhow::Error::msg)?;
+        let (zo, ze) = parts(&e.z);
+        let part = |z: &Perturbation, what: &str| {
+            apply(&scene, z)
+                .map_err(|err| anyhow::anyhow!("{file}: scene {}: the {what} part of its z: {err}", e.scene))
+        };
+        objects.push((e.scene.clone(), part(&zo, "object")?));
+        ego.push((e.scene.clone(), part(&ze, "ego")?));
+    }
     let starts: Vec<(String, EpisodeInit)> = entries.into_iter().map(|(e, init)| (e.scene, init)).collect();
     let s2 = run(&format!("{file} ({hash})"), starts)?;
-    Ok((s1, real, s2))
+    let s2_objects = run(&format!("{file} ({hash}), objects only"), objects)?;
+    let s2_ego = run(&format!("{file} ({hash}), ego only"), ego)?;
+    Ok(Stages { stage1: s1, stage1_real: real, stage2: s2, stage2_objects: s2_objects, stage2_ego: s2_ego })
 }
 
 /// Settings of the stage-2 search.
@@ -494,6 +551,24 @@ mod tests {
         assert!((z.objects()[1].dt_s - 0.5 * zmax.obj_dt_s).abs() < 1e-6);
         assert!(z.ego.is_zero());
         assert!(z.within(&zmax));
+    }
+
+    #[test]
+    fn parts_split_a_z_into_its_objects_and_its_ego() {
+        let objs =
+            [ObjectPerturbation { obj: 3, dv: -0.25, dt_s: 1.5 }, ObjectPerturbation { obj: 1, dv: 0.4, dt_s: -0.5 }];
+        let ego = EgoPerturbation { ds_m: -1.5, dd_m: 0.25, dpsi_rad: 0.05, dv_mps: 2.0 };
+        let z = Perturbation::new(&objs, ego).unwrap();
+        let (zo, ze) = parts(&z);
+        assert_eq!(zo.objects(), &objs[..]);
+        assert!(zo.ego.is_zero());
+        assert!(ze.objects().is_empty());
+        assert_eq!(ze.ego, ego);
+        // The object part's serialised form has the objects and a zero ego, the ego part no objects.
+        let j = serde_json::to_value(ze).unwrap();
+        assert_eq!(j["objects"].as_array().unwrap().len(), 0);
+        assert_eq!(j["ego"]["dv_mps"].as_f64().unwrap(), 2.0);
+        assert_eq!(parts(&Perturbation::ZERO), (Perturbation::ZERO, Perturbation::ZERO));
     }
 
     #[test]

@@ -511,7 +511,7 @@ fn bench(
         }
         Some((dir, starts))
     };
-    let (stage1, stage1_real, stage2r) = bench::bench(
+    let stages = bench::bench(
         &p,
         version,
         (scenes, s1),
@@ -525,9 +525,7 @@ fn bench(
         policy_version: version,
         stage2_file: file,
         stage2_hash: hash,
-        stage1,
-        stage1_real,
-        stage2: stage2r,
+        stages,
     };
     let md = report.markdown();
     print!("{md}");

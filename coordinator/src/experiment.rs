@@ -229,6 +229,44 @@ fn bench_table(
     s
 }
 
+/// The columns of "stage 2 taken apart" (`actor bench`'s object-only and ego-only runs of the
+/// stage-2 set).
+const PART_COLUMNS: [(&str, &str); 7] = [
+    ("stage2", "nc"),
+    ("stage2_objects", "nc"),
+    ("stage2_objects", "ttc"),
+    ("stage2_objects", "collision_at_fault"),
+    ("stage2_ego", "nc"),
+    ("stage2_ego", "dac"),
+    ("stage2_ego", "off_road"),
+];
+
+/// Stage 2 in its two parts, one row per config whose final benches have them (benches
+/// written before `actor bench` ran the parts have none), or `None`.
+fn parts_table(by: &BTreeMap<&str, Vec<&CellResult>>, order: &[String]) -> Option<String> {
+    let mut s = String::from(
+        "| config | seeds | S2 NC | objects only: NC | TTC | at-fault coll. | ego only: NC | DAC | off-road |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
+    );
+    let mut any = false;
+    for name in order {
+        let Some(rs) = by.get(name.as_str()) else { continue };
+        let benches: Vec<&Value> = rs.iter().map(|r| &r.bench).filter(|b| b.get("stage2_objects").is_some()).collect();
+        if benches.is_empty() {
+            continue;
+        }
+        any = true;
+        let mut line = format!("| {name} | {} |", benches.len());
+        for (stage, key) in PART_COLUMNS {
+            let v: Vec<f64> = benches.iter().filter_map(|b| stage_value(b, stage, key)).collect();
+            line.push_str(&format!(" {} |", fmt_pm(&v)));
+        }
+        s.push_str(&line);
+        s.push('\n');
+    }
+    any.then_some(s)
+}
+
 fn stage_value(bench: &Value, stage: &str, key: &str) -> Option<f64> {
     bench.get(stage)?.get("report")?.get(key)?.as_f64()
 }
@@ -251,6 +289,15 @@ pub fn summary(results: &[CellResult], order: &[String], env_steps: u64, baselin
         s.push_str(&format!("Stage-2 set: {h}{}.\n\n", if same { "" } else { " (NOT the same in every cell)" }));
     }
     s.push_str(&bench_table(&by, order, |r| Some(&r.bench)));
+    if let Some(t) = parts_table(&by, order) {
+        s.push_str(
+            "\n## Stage 2 taken apart\n\nThe final policies on the stage-2 set with each z's object part only (the \
+             objects' δv, δt; the ego as logged) and with its ego part only (δs, δd, δψ, δv; no object perturbed). A \
+             stage-2 episode ends when the ego leaves the road, so under the full z an ego sent off the road early never \
+             meets the objects: the parts say where the failures come from.\n\n",
+        );
+        s.push_str(&t);
+    }
     let col = |rs: &[&CellResult], stage: &str, key: &str| -> Vec<f64> {
         rs.iter().filter_map(|r| stage_value(&r.bench, stage, key)).collect()
     };
@@ -464,6 +511,35 @@ mod tests {
         assert!(s.contains("| a | 1 | 98.0 |"), "{s}");
         assert!(!s.contains("G_φ and buffer B"), "no Δξ in these cells, no table: {s}");
         assert!(!s.contains("Ordering found"), "one config has nothing to be ordered against: {s}");
+    }
+
+    #[test]
+    fn stage_two_taken_apart_only_where_the_benches_have_the_parts() {
+        let cell = |config: &str, seed| Cell { config: config.into(), path: "x.toml".into(), seed };
+        let old = serde_json::json!({"stage1": {"report": {"nc": 99.0}}, "stage2": {"report": {"nc": 67.0}}});
+        let new = |nc_obj: f64| {
+            serde_json::json!({
+                "stage1": {"report": {"nc": 99.0}},
+                "stage2": {"report": {"nc": 67.0}},
+                "stage2_objects": {"report": {"nc": nc_obj, "ttc": 60.0, "collision_at_fault": 30.0}},
+                "stage2_ego": {"report": {"nc": 96.0, "dac": 90.0, "off_road": 10.0}},
+            })
+        };
+        let r = |c: &str, seed, bench| CellResult { cell: cell(c, seed), bench, selected: None, metrics: vec![] };
+        let order = ["a".to_string(), "b".to_string()];
+        let s = summary(&[r("a", 1, old.clone()), r("b", 1, old.clone())], &order, 1000, "a");
+        assert!(!s.contains("Stage 2 taken apart"), "{s}");
+        // Config b's two seeds have the parts (object-only NC 70 and 74: 72 ± 12.706·2/√2 = 25.4); a has none.
+        let s = summary(&[r("a", 1, old), r("b", 1, new(70.0)), r("b", 2, new(74.0))], &order, 1000, "a");
+        assert!(s.contains("## Stage 2 taken apart"), "{s}");
+        assert!(
+            s.contains(
+                "| b | 2 | 67.0 ± 0.0 | 72.0 ± 25.4 | 60.0 ± 0.0 | 30.0 ± 0.0 | 96.0 ± 0.0 | 90.0 ± 0.0 | 10.0 ± 0.0 |"
+            ),
+            "{s}"
+        );
+        let part = &s[s.find("## Stage 2 taken apart").unwrap()..];
+        assert!(!part.contains("| a |"), "a's benches have no parts: {s}");
     }
 
     #[test]

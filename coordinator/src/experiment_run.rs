@@ -138,7 +138,8 @@ pub fn experiment(
             std::fs::remove_dir_all(&run).with_context(|| format!("removing {}", run.display()))?;
         }
         std::fs::create_dir_all(&dir)?;
-        println!("{tag}: training ({left} cells left, {eta}); log in {}", dir.join("up.log").display());
+        let cells_left = if left == 1 { "1 cell left".to_string() } else { format!("{left} cells left") };
+        println!("{tag}: training ({cells_left}, {eta}); log in {}", dir.join("up.log").display());
         let t0 = Instant::now();
         let log = std::fs::File::create(dir.join("up.log"))?;
         let mut cmd = std::process::Command::new(&me);
