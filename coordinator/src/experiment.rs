@@ -205,28 +205,33 @@ const COLUMNS: [(&str, &str); 12] = [
 
 const TABLE_HEAD: &str = "| config | seeds | S1 NC | S1 DAC | S1 TTC | S1 EP | S2 NC | S2 DAC | S2 TTC | S2 EP | S1 goal | S2 goal | S1 at-fault coll. | S2 at-fault coll. |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
 
-/// One table row per config: the mean ± t-interval over the benches `pick` returns.
+/// One table row per config that has benches: the mean ± t-interval over the benches `pick`
+/// returns, one column per (stage, key) of `columns`, under `head`; `None` without a row.
 fn bench_table(
     by: &BTreeMap<&str, Vec<&CellResult>>,
     order: &[String],
+    head: &str,
+    columns: &[(&str, &str)],
     pick: fn(&CellResult) -> Option<&Value>,
-) -> String {
-    let mut s = String::from(TABLE_HEAD);
+) -> Option<String> {
+    let mut s = String::from(head);
+    let mut rows = 0;
     for name in order {
         let Some(rs) = by.get(name.as_str()) else { continue };
         let benches: Vec<&Value> = rs.iter().filter_map(|r| pick(r)).collect();
         if benches.is_empty() {
             continue;
         }
+        rows += 1;
         let mut line = format!("| {name} | {} |", benches.len());
-        for (stage, key) in COLUMNS {
+        for (stage, key) in columns {
             let v: Vec<f64> = benches.iter().filter_map(|b| stage_value(b, stage, key)).collect();
             line.push_str(&format!(" {} |", fmt_pm(&v)));
         }
         s.push_str(&line);
         s.push('\n');
     }
-    s
+    (rows > 0).then_some(s)
 }
 
 /// The columns of "stage 2 taken apart" (`actor bench`'s object-only and ego-only runs of the
@@ -241,30 +246,12 @@ const PART_COLUMNS: [(&str, &str); 7] = [
     ("stage2_ego", "off_road"),
 ];
 
+const PART_HEAD: &str = "| config | seeds | S2 NC | objects only: NC | TTC | at-fault coll. | ego only: NC | DAC | off-road |\n|---|---|---|---|---|---|---|---|---|\n";
+
 /// Stage 2 in its two parts, one row per config whose final benches have them (benches
 /// written before `actor bench` ran the parts have none), or `None`.
 fn parts_table(by: &BTreeMap<&str, Vec<&CellResult>>, order: &[String]) -> Option<String> {
-    let mut s = String::from(
-        "| config | seeds | S2 NC | objects only: NC | TTC | at-fault coll. | ego only: NC | DAC | off-road |\n\
-         |---|---|---|---|---|---|---|---|---|\n",
-    );
-    let mut any = false;
-    for name in order {
-        let Some(rs) = by.get(name.as_str()) else { continue };
-        let benches: Vec<&Value> = rs.iter().map(|r| &r.bench).filter(|b| b.get("stage2_objects").is_some()).collect();
-        if benches.is_empty() {
-            continue;
-        }
-        any = true;
-        let mut line = format!("| {name} | {} |", benches.len());
-        for (stage, key) in PART_COLUMNS {
-            let v: Vec<f64> = benches.iter().filter_map(|b| stage_value(b, stage, key)).collect();
-            line.push_str(&format!(" {} |", fmt_pm(&v)));
-        }
-        s.push_str(&line);
-        s.push('\n');
-    }
-    any.then_some(s)
+    bench_table(by, order, PART_HEAD, &PART_COLUMNS, |r| Some(&r.bench).filter(|b| b.get("stage2_objects").is_some()))
 }
 
 fn stage_value(bench: &Value, stage: &str, key: &str) -> Option<f64> {
@@ -288,7 +275,7 @@ pub fn summary(results: &[CellResult], order: &[String], env_steps: u64, baselin
         let same = hashes.iter().all(|x| x == h);
         s.push_str(&format!("Stage-2 set: {h}{}.\n\n", if same { "" } else { " (NOT the same in every cell)" }));
     }
-    s.push_str(&bench_table(&by, order, |r| Some(&r.bench)));
+    s.push_str(&bench_table(&by, order, TABLE_HEAD, &COLUMNS, |r| Some(&r.bench)).unwrap_or_default());
     if let Some(t) = parts_table(&by, order) {
         s.push_str(
             "\n## Stage 2 taken apart\n\nThe final policies on the stage-2 set with each z's object part only (the \
@@ -317,7 +304,7 @@ pub fn summary(results: &[CellResult], order: &[String], env_steps: u64, baselin
              {}.\n\n",
             versions.join(", ")
         ));
-        s.push_str(&bench_table(&by, order, |r| r.selected.as_ref()));
+        s.push_str(&bench_table(&by, order, TABLE_HEAD, &COLUMNS, |r| r.selected.as_ref()).unwrap_or_default());
     }
     // Steps and km to reach the baseline's final training at-fault collision rate.
     let finals: Vec<f64> = by
