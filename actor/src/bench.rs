@@ -292,11 +292,10 @@ pub fn bench(
     };
     let (file, hash, entries) = stage2;
     let (mut objects, mut ego) = (Vec::with_capacity(entries.len()), Vec::with_capacity(entries.len()));
-    for (e, _) in &entries {
-        let scene = generated_scene(&e.scene).map_err(anyhow::Error::msg)?;
+    for (e, init) in &entries {
         let (zo, ze) = parts(&e.z);
         let part = |z: &Perturbation, what: &str| {
-            apply(&scene, z)
+            apply(&init.scene, z)
                 .map_err(|err| anyhow::anyhow!("{file}: scene {}: the {what} part of its z: {err}", e.scene))
         };
         objects.push((e.scene.clone(), part(&zo, "object")?));
