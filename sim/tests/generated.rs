@@ -47,3 +47,47 @@ fn expert_replay_is_safe_on_every_generated_scene() {
     }
     assert_eq!(checked, 500);
 }
+
+/// A mistyped coordinate (one road point or one valid object position kilometres away) or a
+/// road thousands of kilometres long is refused with the path of the point, before the map
+/// sizes its grids by it; a scene at the limit's scale still compiles.
+#[test]
+fn a_scene_too_wide_or_with_too_much_road_is_refused_by_name() {
+    use tpsp_sim::scene::{MAX_ROAD_LENGTH_M, MAX_SCENE_SPAN_M, Point};
+    let base = generate(Family::ALL[0], 3, &GenConfig::default());
+    let compile =
+        |f: &tpsp_sim::scene::SceneFile| Scene::compile(f, "gen", "gen.json").map(|_| ()).map_err(|e| e.to_string());
+    compile(&base).unwrap();
+
+    let mut f = base.clone();
+    f.roads[2].geometry[1].x += 1e6;
+    let e = compile(&f).unwrap_err();
+    assert!(e.starts_with("gen.json: roads[2].geometry[1]: the scene spans "), "{e}");
+    assert!(e.contains(&format!("more than {MAX_SCENE_SPAN_M:.0} m a side")), "{e}");
+
+    let mut f = base.clone();
+    let t = f.objects[1].valid.iter().position(|&v| v).unwrap();
+    f.objects[1].position[t].y -= 3e5;
+    let e = compile(&f).unwrap_err();
+    assert!(e.starts_with(&format!("gen.json: objects[1].position[{t}]: the scene spans ")), "{e}");
+
+    // An invalid step's position is not part of the scene.
+    let mut f = base.clone();
+    if let Some(t) = f.objects[1].valid.iter().position(|&v| !v) {
+        f.objects[1].position[t].y -= 3e5;
+        compile(&f).unwrap();
+    }
+
+    // 12 km of span is fine (the legacy collision fixture spans 10.8 km).
+    let mut f = base.clone();
+    let p = f.roads[0].geometry[0];
+    f.roads[0].geometry.push(Point { x: p.x + 12_000.0, ..p });
+    compile(&f).unwrap();
+
+    // A road going back and forth over 19 km: 30 legs, 570 km.
+    let mut f = base.clone();
+    f.roads[0].geometry = (0..31).map(|k| Point { x: p.x + if k % 2 == 0 { 0.0 } else { 19_000.0 }, ..p }).collect();
+    let e = compile(&f).unwrap_err();
+    assert!(e.starts_with("gen.json: roads: "), "{e}");
+    assert!(e.contains(&format!("m of road in all, more than {MAX_ROAD_LENGTH_M:.0} m")), "{e}");
+}

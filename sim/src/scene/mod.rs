@@ -16,6 +16,14 @@ pub const EPISODE_START_STEP: usize = 10;
 pub const EPISODE_END_STEP: usize = 90;
 /// Simulation step length.
 pub const DT_S: f32 = 0.1;
+/// Widest scene a side, road points and valid object positions together *(ours)*. A WOMD scene
+/// spans a few hundred metres (the three real scenes of `../shared/data`: 212–336 m), the
+/// legacy collision fixture 10.8 km; the map's grids grow with the square of the span (20 km:
+/// 4 M cells of 10 m), so one mistyped coordinate must not take the memory of the machine.
+pub const MAX_SCENE_SPAN_M: f64 = 20_000.0;
+/// Most road polyline length a scene may hold *(ours)*; the map splits it into 5 m segments
+/// (500 km: 100 k segments). The real scenes hold 3.3–6.4 km.
+pub const MAX_ROAD_LENGTH_M: f64 = 500_000.0;
 
 /// Object types the simulator keeps (`unset` and `other` are skipped).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -179,6 +187,55 @@ pub struct Scene {
     pub skipped: SkipCounts,
 }
 
+/// Refuse a scene wider than [`MAX_SCENE_SPAN_M`] a side (naming the point farthest from the
+/// centre, the likely typo) or with more than [`MAX_ROAD_LENGTH_M`] of road, before the map
+/// sizes its grids by it.
+fn check_extent(src: &SceneFile, origin: [f64; 2], file: &str) -> Result<(), SceneError> {
+    let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    // The farthest point: its distance, whether it is a road point, and its two indices.
+    let mut far = (0.0f64, false, 0usize, 0usize);
+    let mut see = |p: &Point, road: bool, i: usize, k: usize| {
+        b = [b[0].min(p.x), b[1].min(p.y), b[2].max(p.x), b[3].max(p.y)];
+        let d = (p.x - origin[0]).abs().max((p.y - origin[1]).abs());
+        if d > far.0 {
+            far = (d, road, i, k);
+        }
+    };
+    for (i, o) in src.objects.iter().enumerate() {
+        for (t, (p, _)) in o.position.iter().zip(&o.valid).enumerate().filter(|(_, (_, v))| **v) {
+            see(p, false, i, t);
+        }
+    }
+    let mut road_len = 0.0;
+    for (i, r) in src.roads.iter().enumerate() {
+        for (k, p) in r.geometry.iter().enumerate() {
+            see(p, true, i, k);
+        }
+        road_len += r.geometry.windows(2).map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y)).sum::<f64>();
+    }
+    let (w, h) = (b[2] - b[0], b[3] - b[1]);
+    if w > MAX_SCENE_SPAN_M || h > MAX_SCENE_SPAN_M {
+        let (d, road, i, k) = far;
+        let path = if road { format!("roads[{i}].geometry[{k}]") } else { format!("objects[{i}].position[{k}]") };
+        return Err(SceneError::field(
+            file,
+            path,
+            format!(
+                "the scene spans {w:.0} m × {h:.0} m, more than {MAX_SCENE_SPAN_M:.0} m a side; this point lies \
+                 {d:.0} m from the scene's centre"
+            ),
+        ));
+    }
+    if road_len > MAX_ROAD_LENGTH_M {
+        return Err(SceneError::field(
+            file,
+            "roads",
+            format!("{road_len:.0} m of road in all, more than {MAX_ROAD_LENGTH_M:.0} m"),
+        ));
+    }
+    Ok(())
+}
+
 impl Scene {
     /// Compile a validated scene file. `file` names the source in errors.
     pub fn compile(src: &SceneFile, id: impl Into<String>, file: &str) -> Result<Scene, SceneError> {
@@ -201,6 +258,7 @@ impl Scene {
             }
         }
         let origin = if n > 0 { [sx / n as f64, sy / n as f64] } else { [0.0, 0.0] };
+        check_extent(src, origin, file)?;
         let cx = |x: f64| (x - origin[0]) as f32;
         let cy = |y: f64| (y - origin[1]) as f32;
 
