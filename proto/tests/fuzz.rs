@@ -4,9 +4,11 @@
 //! whatever is accepted is usable (a parsed chunk's every slice can be read).
 //!
 //! `TPSP_FUZZ_CASES` sets the number of cases per property (256 by default, for CI); the
-//! issue #13 figure is `TPSP_FUZZ_CASES=10000 cargo test -p tpsp-proto --test fuzz`.
+//! issue #13 figure is `TPSP_FUZZ_CASES=10000 cargo test -p tpsp-proto --test fuzz`. Each run
+//! draws new cases; the seed goes to stderr, and `PROPTEST_RNG_SEED=<seed>` replays them.
 
 use proptest::prelude::*;
+use proptest::test_runner::RngSeed;
 use prost::Message;
 use tpsp_proto::chunk::{AlignedBuf, ChunkLayout, ChunkMeta, ChunkView, ChunkWriter, Expectation};
 use tpsp_proto::config::RunConfig;
@@ -14,13 +16,15 @@ use tpsp_proto::convert::{
     EpisodeBatch, EpisodeReport, JoinInfo, SampleRequest, ThreatBatch, ThreatSeries, perturbation_from_proto,
 };
 use tpsp_proto::v1;
-
-fn cases() -> u32 {
-    std::env::var("TPSP_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(256)
-}
+use tpsp_sim::testkit::{fuzz_cases, fuzz_seed};
 
 fn config() -> ProptestConfig {
-    ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() }
+    ProptestConfig {
+        cases: fuzz_cases(),
+        rng_seed: RngSeed::Fixed(fuzz_seed()),
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    }
 }
 
 const RUN: u64 = 0x0123_4567_89ab_cdef;

@@ -115,3 +115,25 @@ pub fn sample_inits() -> Vec<EpisodeInit> {
     }
     v
 }
+
+/// Cases per property of the fuzz tests: `$TPSP_FUZZ_CASES`, else 256 (the suite's figure).
+pub fn fuzz_cases() -> u32 {
+    std::env::var("TPSP_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(256)
+}
+
+/// The seed of a fuzz test binary's random cases: `$PROPTEST_RNG_SEED`, else one drawn from
+/// the clock, so that each run explores new cases. It is written to stderr past the test
+/// harness's capture once per binary, so that a run killed from outside (out of memory, a
+/// timeout) still names the seed that reproduces it.
+pub fn fuzz_seed() -> u64 {
+    static SEED: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+    *SEED.get_or_init(|| {
+        let seed = std::env::var("PROPTEST_RNG_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or_else(|| {
+            let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+            crate::rng::Rng::new(t.as_nanos() as u64 ^ u64::from(std::process::id())).next_u64()
+        });
+        use std::io::Write;
+        let _ = writeln!(std::io::stderr(), "fuzz: PROPTEST_RNG_SEED={seed} reproduces these cases");
+        seed
+    })
+}

@@ -4,17 +4,16 @@
 //! with an error; nothing panics.
 //!
 //! `TPSP_FUZZ_CASES` sets the number of cases per property (256 by default, for CI); the
-//! issue #13 figure is `TPSP_FUZZ_CASES=10000 cargo test -p tpsp-sim --test fuzz`.
+//! issue #13 figure is `TPSP_FUZZ_CASES=10000 cargo test -p tpsp-sim --test fuzz`. Each run
+//! draws new cases; the seed goes to stderr, and `PROPTEST_RNG_SEED=<seed>` replays them.
 
 use proptest::prelude::*;
+use proptest::test_runner::RngSeed;
 use std::sync::OnceLock;
 use tpsp_sim::Scene;
 use tpsp_sim::generate::{Family, GenConfig, generate};
 use tpsp_sim::scene::{LoadOptions, parse_scene};
-
-fn cases() -> u32 {
-    std::env::var("TPSP_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(256)
-}
+use tpsp_sim::testkit::{fuzz_cases, fuzz_seed};
 
 /// One generated scene per family as GPUDrive JSON text.
 fn scenes() -> &'static [String] {
@@ -35,7 +34,12 @@ fn check(bytes: &[u8]) -> Result<(), TestCaseError> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig {
+        cases: fuzz_cases(),
+        rng_seed: RngSeed::Fixed(fuzz_seed()),
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    })]
 
     /// Random byte edits and a random truncation.
     #[test]

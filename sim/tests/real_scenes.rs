@@ -140,9 +140,14 @@ fn load_small_real_scene() -> Option<String> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig {
+        cases: 200,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(tpsp_sim::testkit::fuzz_seed()),
+        ..ProptestConfig::default()
+    })]
 
-    /// Random byte edits of a real scene: the loader returns Ok or Err, never panics.
+    /// Random byte edits of a real scene: the loader returns Ok or an Err that names its file,
+    /// and an accepted scene compiles or fails with an error; never a panic.
     #[test]
     fn fuzz_bytes_never_panic(edits in prop::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..8)) {
         let Some(text) = small_real_scene() else { return Ok(()) };
@@ -151,8 +156,12 @@ proptest! {
             let i = i.index(bytes.len());
             bytes[i] = b;
         }
-        let _ = parse_scene("fuzz.json", &bytes, LoadOptions::default());
-        let _ = parse_scene("fuzz.json", &bytes, LoadOptions { lenient: true });
+        for lenient in [false, true] {
+            match parse_scene("fuzz.json", &bytes, LoadOptions { lenient }) {
+                Ok(f) => { let _ = Scene::compile(&f, "fuzz", "fuzz.json"); }
+                Err(e) => prop_assert!(e.to_string().starts_with("fuzz.json: ")),
+            }
+        }
     }
 
     /// Random value replacements at random JSON paths: never a panic, and an Err names a path.
