@@ -91,3 +91,25 @@ fn a_scene_too_wide_or_with_too_much_road_is_refused_by_name() {
     assert!(e.starts_with("gen.json: roads: "), "{e}");
     assert!(e.contains(&format!("m of road in all, more than {MAX_ROAD_LENGTH_M:.0} m")), "{e}");
 }
+
+/// An object's box larger than [`MAX_OBJECT_SIZE_M`] a side is refused by name (each step
+/// looks the box up in the map's cells); a bus-sized one loads.
+#[test]
+fn an_object_box_too_large_is_refused_by_name() {
+    use tpsp_sim::scene::MAX_OBJECT_SIZE_M;
+    let base = generate(Family::ALL[0], 3, &GenConfig::default());
+    let with = |key: &str, x: f64| {
+        let mut v: serde_json::Value = serde_json::from_str(&base.to_json_string()).unwrap();
+        v["objects"][1][key] = serde_json::json!(x);
+        parse_scene("gen.json", v.to_string().as_bytes(), LoadOptions::default()).map(|_| ()).map_err(|e| e.to_string())
+    };
+    with("length", 25.0).unwrap();
+    with("width", MAX_OBJECT_SIZE_M).unwrap();
+    assert_eq!(
+        with("length", 1e6).unwrap_err(),
+        format!(
+            "gen.json: objects[1].length: must be ≤ {MAX_OBJECT_SIZE_M:.0} m (a long bus is about 25 m), found 1000000"
+        )
+    );
+    assert!(with("height", 150.5).unwrap_err().starts_with("gen.json: objects[1].height: must be ≤ "));
+}

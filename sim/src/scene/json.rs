@@ -5,6 +5,7 @@
 //! `tfrecord-…_4.json: objects[3].position[17].x: expected a number, found null`.
 //! The loader never panics, whatever the input (a proptest fuzzes it).
 
+use super::MAX_OBJECT_SIZE_M;
 use super::file::{LOG_STEPS, ObjectRecord, Point, RoadRecord, SceneFile};
 use serde_json::{Map, Value};
 use std::fmt::Write as _;
@@ -243,7 +244,13 @@ fn object(w: &mut Walker<'_>, v: &Value, lenient: bool) -> Result<ObjectRecord, 
     let dim = |key: &str, w: &mut Walker<'_>| -> Result<f64, SceneError> {
         w.with(format_args!(".{key}"), |w| {
             let x = w.f64(w.req_here(m, key)?)?;
-            if x < 0.0 { Err(w.err("", format!("must be ≥ 0, found {x}"))) } else { Ok(x) }
+            if x < 0.0 {
+                Err(w.err("", format!("must be ≥ 0, found {x}")))
+            } else if x > MAX_OBJECT_SIZE_M {
+                Err(w.err("", format!("must be ≤ {MAX_OBJECT_SIZE_M:.0} m (a long bus is about 25 m), found {x}")))
+            } else {
+                Ok(x)
+            }
         })
     };
     let width = dim("width", w)?;

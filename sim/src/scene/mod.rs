@@ -24,6 +24,9 @@ pub const MAX_SCENE_SPAN_M: f64 = 20_000.0;
 /// Most road polyline length a scene may hold *(ours)*; the map splits it into 5 m segments
 /// (500 km: 100 k segments). The real scenes hold 3.3–6.4 km.
 pub const MAX_ROAD_LENGTH_M: f64 = 500_000.0;
+/// Largest width, length or height of an object *(ours)*: the box is looked up in the map's
+/// 10 m cells every step, so a mistyped size must not make each step visit all of them.
+pub const MAX_OBJECT_SIZE_M: f64 = 100.0;
 
 /// Object types the simulator keeps (`unset` and `other` are skipped).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
