@@ -116,6 +116,22 @@ pub fn sample_inits() -> Vec<EpisodeInit> {
     v
 }
 
+/// One fuzz case of the scene loader: `bytes` as `fuzz.json`, strict and lenient; an accepted
+/// scene is compiled (its result may be an error), a refused one must name the file. `Err` holds
+/// the error that did not.
+pub fn fuzz_load(bytes: &[u8]) -> Result<(), String> {
+    for lenient in [false, true] {
+        match crate::scene::parse_scene("fuzz.json", bytes, crate::scene::LoadOptions { lenient }) {
+            Ok(f) => {
+                let _ = Scene::compile(&f, "fuzz", "fuzz.json");
+            }
+            Err(e) if !e.to_string().starts_with("fuzz.json: ") => return Err(e.to_string()),
+            Err(_) => {}
+        }
+    }
+    Ok(())
+}
+
 /// Cases per property of the fuzz tests: `$TPSP_FUZZ_CASES`, else 256 (the suite's figure).
 pub fn fuzz_cases() -> u32 {
     std::env::var("TPSP_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(256)

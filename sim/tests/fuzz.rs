@@ -10,10 +10,8 @@
 use proptest::prelude::*;
 use proptest::test_runner::RngSeed;
 use std::sync::OnceLock;
-use tpsp_sim::Scene;
 use tpsp_sim::generate::{Family, GenConfig, generate};
-use tpsp_sim::scene::{LoadOptions, parse_scene};
-use tpsp_sim::testkit::{fuzz_cases, fuzz_seed};
+use tpsp_sim::testkit::{fuzz_cases, fuzz_load, fuzz_seed};
 
 /// One generated scene per family as GPUDrive JSON text.
 fn scenes() -> &'static [String] {
@@ -22,15 +20,7 @@ fn scenes() -> &'static [String] {
 }
 
 fn check(bytes: &[u8]) -> Result<(), TestCaseError> {
-    for lenient in [false, true] {
-        match parse_scene("fuzz.json", bytes, LoadOptions { lenient }) {
-            Ok(f) => {
-                let _ = Scene::compile(&f, "fuzz", "fuzz.json");
-            }
-            Err(e) => prop_assert!(e.to_string().starts_with("fuzz.json: "), "{e}"),
-        }
-    }
-    Ok(())
+    fuzz_load(bytes).map_err(|e| TestCaseError::fail(format!("an error that does not name its file: {e}")))
 }
 
 proptest! {

@@ -156,11 +156,8 @@ proptest! {
             let i = i.index(bytes.len());
             bytes[i] = b;
         }
-        for lenient in [false, true] {
-            match parse_scene("fuzz.json", &bytes, LoadOptions { lenient }) {
-                Ok(f) => { let _ = Scene::compile(&f, "fuzz", "fuzz.json"); }
-                Err(e) => prop_assert!(e.to_string().starts_with("fuzz.json: ")),
-            }
+        if let Err(e) = tpsp_sim::testkit::fuzz_load(&bytes) {
+            prop_assert!(false, "an error that does not name its file: {e}");
         }
     }
 
@@ -180,11 +177,8 @@ proptest! {
             }
         }
         let bytes = v.to_string().into_bytes();
-        for lenient in [false, true] {
-            match parse_scene("fuzz.json", &bytes, LoadOptions { lenient }) {
-                Ok(f) => { let _ = Scene::compile(&f, "fuzz", "fuzz.json"); }
-                Err(e) => prop_assert!(e.to_string().starts_with("fuzz.json: ")),
-            }
+        if let Err(e) = tpsp_sim::testkit::fuzz_load(&bytes) {
+            prop_assert!(false, "an error that does not name its file: {e}");
         }
     }
 }
